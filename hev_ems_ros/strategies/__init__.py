@@ -1,0 +1,1 @@
+"""Energy-management strategies: analytical PMP, convex program, DP, online adaptive PMP."""

@@ -1,0 +1,1 @@
+"""Drive-cycle simulator node for the hev-ems closed loop."""
