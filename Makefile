@@ -1,0 +1,28 @@
+# hev-ems: `make run` (the main job) and `make test` (the test suite) work on a fresh machine with
+# only python3, cmake and gcc: each sets up what is missing first.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+STAMP := $(VENV)/.hev-ems-installed
+
+.PHONY: setup run test bench clean
+
+setup: $(STAMP)
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+
+$(STAMP): pyproject.toml | $(PY)
+	$(PIP) install -q -e '.[dev]'
+	touch $@
+
+run: $(STAMP)
+	$(VENV)/bin/hev-ems solve --cycle nedc --method all
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+clean:
+	rm -rf build $(VENV)

@@ -1,0 +1,1 @@
+"""Subcommands of ``hev-ems``: one module each, with ``register(subparsers)``."""

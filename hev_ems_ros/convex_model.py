@@ -1,0 +1,299 @@
+"""The convex model of PAPER.md section 3.1: quadratic power fits (Eq. 25-26) and a frozen battery (Eq. 22-24).
+
+Fits, per shaft speed ``w`` of a speed grid (constrained least squares, ``a2 >= 0`` and ``b2 >= 0``
+enforced so that the model stays convex):
+
+- fuel power   P_fuel(T_i, w) = H_f m_f(w, T_i)        ~ a0(w) + a1(w) T_i + a2(w) T_i^2   [W]
+- electric power P_e(T_e, w) = P_e_machine(k_em w, T_e) ~ b0(w) + b1(w) T_e + b2(w) T_e^2   [W]
+
+``T_e`` is the MACHINE torque (the machine turns at ``k_em w``), ``T_i`` the engine torque, both in N m.
+The fuel fit uses the feasible part of the map, T_i in [0, T_max(w)]; the electric fit
+T_e in [T_min(k_em w), T_max(k_em w)]; torques sampled uniformly.
+
+Speed grid: shaft speeds from 0 to max(engine max speed, machine max speed / k_em), with the engine
+idle and max speeds and the machine max speed inserted as nodes so that the rules below are exact
+under linear interpolation:
+
+- Below engine idle speed the engine cannot couple. The fuel coefficients there are those of the idle
+  speed (the engine runs at idle and drives the shaft through the slipping clutch, PLANT.md, Engine):
+  deciding whether the engine may be on, and with which torque, is the strategies' job.
+- Above the engine max speed the engine cannot be coupled either (a gear error); the coefficients are
+  held at those of the max speed. Above the machine's max speed the electric fit is held likewise.
+
+Coefficients between nodes are interpolated linearly in ``w`` (``ConvexModel.coefficients``).
+
+Error report (the paper's Fig. 2 and 3), ``FitReport``: evaluated with the INTERPOLATED coefficients,
+at every node and at every midpoint between two nodes (where the interpolation error is largest), over
+the same torque range as the fit (``n_torques`` points). At one speed:
+
+    max_rel_err = max_T |P_fit(T) - P_true(T)| / max_T |P_true(T)|
+
+relative to the largest absolute power at that speed rather than pointwise, because P_e crosses zero
+at T_e = 0 (a pointwise ratio would blow up there; the paper's pointwise formula is undefined there).
+``rms_w`` is the RMS of P_fit - P_true over the torque samples, in W. Fuel errors are reported only at
+speeds where the engine can couple (idle..max), electric errors at speeds in (0, machine max / k_em].
+Overall: the max of the per-speed maxima; the RMS over all samples of all reported speeds.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import UserError
+from .vehicle.model import RPM, Vehicle
+
+COEFFICIENT_NAMES = ("a0", "a1", "a2", "b0", "b1", "b2")
+
+
+@dataclass(frozen=True)
+class ConvexModel:
+    """Per-speed quadratic coefficients on ``speeds_radps`` plus the frozen battery.
+
+    Units: a0, b0 in W; a1, b1 in W/(N m); a2, b2 in W/(N m)^2. Speeds are SHAFT speeds (rad/s);
+    the b coefficients take the MACHINE torque T_e.
+    """
+
+    speeds_radps: np.ndarray
+    a0: np.ndarray
+    a1: np.ndarray
+    a2: np.ndarray
+    b0: np.ndarray
+    b1: np.ndarray
+    b2: np.ndarray
+    # torque ranges the fits were made on, per node (engine range is that of the clipped engine speed)
+    engine_torque_max_nm: np.ndarray
+    machine_torque_min_nm: np.ndarray
+    machine_torque_max_nm: np.ndarray
+    # frozen battery (Eq. 22-23) at soe_ref
+    soe_ref: float
+    ocv_v: float
+    r_ohm: float  # mean of r_dis and r_chg at soe_ref
+    energy_j: float
+    i_min_a: float  # <= 0 (charging limit)
+    i_max_a: float  # >= 0
+    # what the strategies need alongside
+    speed_ratio_to_engine: float
+    engine_idle_speed_radps: float
+    engine_max_speed_radps: float
+    machine_max_speed_radps: float  # machine speed (not shaft)
+    fuel_lhv_j_per_g: float
+    accessory_power_w: float
+    vehicle_name: str = ""
+
+    def coefficients(self, speed_radps: np.ndarray | float) -> tuple[np.ndarray, ...]:
+        """(a0, a1, a2, b0, b1, b2) at shaft speed(s), linear in speed between nodes, held at the ends."""
+        w = np.asarray(speed_radps, dtype=float)
+        return tuple(np.interp(w, self.speeds_radps, getattr(self, n)) for n in COEFFICIENT_NAMES)
+
+    def fuel_power_w(self, speed_radps: np.ndarray | float, engine_torque_nm: np.ndarray | float) -> np.ndarray:
+        """Fitted P_fuel(T_i, w) (engine on), W."""
+        a0, a1, a2, *_ = self.coefficients(speed_radps)
+        t = np.asarray(engine_torque_nm, dtype=float)
+        return a0 + t * (a1 + a2 * t)
+
+    def fuel_rate_gps(self, speed_radps: np.ndarray | float, engine_torque_nm: np.ndarray | float) -> np.ndarray:
+        """Fitted fuel mass rate, g/s (P_fuel / H_f)."""
+        return self.fuel_power_w(speed_radps, engine_torque_nm) / self.fuel_lhv_j_per_g
+
+    def electric_power_w(self, speed_radps: np.ndarray | float, machine_torque_nm: np.ndarray | float) -> np.ndarray:
+        """Fitted P_e(T_e, w) at SHAFT speed w, machine torque T_e, W."""
+        _, _, _, b0, b1, b2 = self.coefficients(speed_radps)
+        t = np.asarray(machine_torque_nm, dtype=float)
+        return b0 + t * (b1 + b2 * t)
+
+    def to_dict(self) -> dict:
+        out = {k: _jsonable(getattr(self, k)) for k in self.__dataclass_fields__}
+        return out
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """Fit errors by speed (nodes and midpoints) and overall; definitions in the module docstring.
+
+    Per-speed arrays are NaN where that fit is not reported (fuel below idle / above engine max
+    speed, electric at 0 and above the machine max speed); ``to_dict`` writes those as null.
+    """
+
+    speeds_radps: np.ndarray
+    at_node: np.ndarray  # True at grid nodes, False at midpoints
+    fuel_max_rel_err: np.ndarray
+    fuel_rms_w: np.ndarray
+    elec_max_rel_err: np.ndarray
+    elec_rms_w: np.ndarray
+    fuel_max_rel_err_overall: float
+    fuel_rms_w_overall: float
+    elec_max_rel_err_overall: float
+    elec_rms_w_overall: float
+    # the same, at grid nodes only (pure least-squares error, no speed interpolation)
+    fuel_max_rel_err_nodes: float
+    elec_max_rel_err_nodes: float
+    definition: str = field(default=(
+        "per speed: max_T |fit - true| / max_T |true| over the fitted torque range; rms_w: RMS of fit - true "
+        "in W; evaluated with interpolated coefficients at grid nodes and midpoints; overall: max of per-speed "
+        "maxima, RMS over all samples"))
+
+    def to_dict(self) -> dict:
+        return {k: _jsonable(getattr(self, k)) for k in self.__dataclass_fields__}
+
+
+def _jsonable(value):
+    if isinstance(value, np.ndarray):
+        if value.dtype == bool:
+            return value.tolist()
+        return [None if not np.isfinite(x) else float(x) for x in value.tolist()]
+    if isinstance(value, (float, np.floating)):
+        return None if not np.isfinite(value) else float(value)
+    return value
+
+
+# ---------------------------------------------------------------------------------------------
+# fitting
+
+
+def fit_quadratic_nonneg(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Least-squares c0 + c1 x + c2 x^2 per row with c2 >= 0 enforced.
+
+    ``x``, ``y``: shape (n, m) (n independent fits of m samples). Returns (n, 3). Each row is a convex
+    QP with one inequality: if the unconstrained minimiser has c2 < 0 the constraint is active at the
+    optimum, and the fit is the best straight line (c2 = 0). The basis is scaled per row (x / max|x|)
+    and solved by batched QR, so it is exact to rounding for an exactly quadratic y.
+    """
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    y = np.atleast_2d(np.asarray(y, dtype=float))
+    scale = np.max(np.abs(x), axis=1, keepdims=True)
+    scale = np.where(scale > 0.0, scale, 1.0)
+    u = x / scale
+    basis = np.stack([np.ones_like(u), u, u * u], axis=-1)  # (n, m, 3)
+    c = _lstsq_batched(basis, y)
+    concave = c[:, 2] < 0.0
+    if np.any(concave):
+        c_lin = _lstsq_batched(basis[concave][:, :, :2], y[concave])
+        c[concave] = np.concatenate([c_lin, np.zeros((c_lin.shape[0], 1))], axis=1)
+    s = scale[:, 0]
+    return np.stack([c[:, 0], c[:, 1] / s, c[:, 2] / s**2], axis=1) + 0.0  # + 0.0: no -0.0
+
+
+def _lstsq_batched(basis: np.ndarray, y: np.ndarray) -> np.ndarray:
+    q, r = np.linalg.qr(basis)  # reduced: q (n, m, k), r (n, k, k)
+    rhs = np.einsum("nmk,nm->nk", q, y)
+    return np.linalg.solve(r, rhs[..., None])[..., 0]
+
+
+def speed_grid(vehicle: Vehicle, n_speeds: int = 100) -> np.ndarray:
+    """Shaft speeds 0 .. max(engine max, machine max / k_em), plus the idle and max-speed nodes."""
+    eng, mach = vehicle.engine, vehicle.machine
+    k = mach.speed_ratio_to_engine
+    w_top = max(eng.max_speed_radps, mach.max_speed_radps / k)
+    nodes = np.concatenate([np.linspace(0.0, w_top, n_speeds),
+                            [eng.idle_speed_radps, eng.max_speed_radps, mach.max_speed_radps / k]])
+    nodes = np.unique(nodes[(nodes >= 0.0) & (nodes <= w_top)])
+    # drop near-duplicates (a uniform node within 1e-6 rad/s of an inserted one)
+    keep = np.concatenate([[True], np.diff(nodes) > 1e-6])
+    return nodes[keep]
+
+
+def _torque_samples(lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
+    frac = np.linspace(0.0, 1.0, n)
+    return lo[:, None] + (hi - lo)[:, None] * frac[None, :]
+
+
+def _engine_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(clipped engine speed, torque samples (n, m), true fuel power (n, m))."""
+    eng = vehicle.engine
+    w_eng = np.clip(w, eng.idle_speed_radps, eng.max_speed_radps)
+    t_max = np.maximum(eng.max_torque_nm(w_eng), 0.0)
+    torques = _torque_samples(np.zeros_like(t_max), t_max, n_torques)
+    power = eng.fuel_lhv_j_per_g * eng.fuel_rate_gps(np.broadcast_to(w_eng[:, None], torques.shape), torques)
+    return w_eng, torques, power
+
+
+def _machine_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[np.ndarray, np.ndarray]:
+    """(torque samples (n, m), true electric power (n, m)) at shaft speeds w (machine speed clipped)."""
+    mach = vehicle.machine
+    w_m = np.minimum(mach.speed_ratio_to_engine * w, mach.max_speed_radps)
+    t_lo = np.minimum(mach.min_torque_nm(w_m), 0.0)
+    t_hi = np.maximum(mach.max_torque_nm(w_m), 0.0)
+    torques = _torque_samples(t_lo, t_hi, n_torques)
+    power = mach.electric_power_w(np.broadcast_to(w_m[:, None], torques.shape), torques)
+    return torques, power
+
+
+def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100, n_torques: int = 50) -> ConvexModel:
+    """Fit Eq. 25-26 on the vehicle's maps and freeze the battery at ``soe_ref`` (Eq. 22-23)."""
+    if not (isinstance(soe_ref, (int, float)) and 0.0 <= soe_ref <= 1.0):
+        raise UserError(f"soe_ref must be a number in [0, 1], got {soe_ref!r}")
+    if int(n_speeds) < 2 or int(n_torques) < 3:
+        raise UserError(f"need n_speeds >= 2 and n_torques >= 3, got {n_speeds} and {n_torques}")
+    w = speed_grid(vehicle, int(n_speeds))
+    _, t_eng, p_fuel = _engine_samples(vehicle, w, int(n_torques))
+    t_mach, p_elec = _machine_samples(vehicle, w, int(n_torques))
+    a = fit_quadratic_nonneg(t_eng, p_fuel)
+    b = fit_quadratic_nonneg(t_mach, p_elec)
+    bat = vehicle.battery
+    i_min, i_max = bat.current_limits_a(soe_ref)
+    return ConvexModel(
+        speeds_radps=w, a0=a[:, 0], a1=a[:, 1], a2=a[:, 2], b0=b[:, 0], b1=b[:, 1], b2=b[:, 2],
+        engine_torque_max_nm=t_eng[:, -1].copy(), machine_torque_min_nm=t_mach[:, 0].copy(),
+        machine_torque_max_nm=t_mach[:, -1].copy(),
+        soe_ref=float(soe_ref), ocv_v=float(bat.ocv_v(soe_ref)),
+        r_ohm=float(0.5 * (bat.r_dis_ohm(soe_ref) + bat.r_chg_ohm(soe_ref))), energy_j=float(bat.energy_j),
+        i_min_a=float(i_min), i_max_a=float(i_max),
+        speed_ratio_to_engine=float(vehicle.machine.speed_ratio_to_engine),
+        engine_idle_speed_radps=float(vehicle.engine.idle_speed_radps),
+        engine_max_speed_radps=float(vehicle.engine.max_speed_radps),
+        machine_max_speed_radps=float(vehicle.machine.max_speed_radps),
+        fuel_lhv_j_per_g=float(vehicle.engine.fuel_lhv_j_per_g), accessory_power_w=float(vehicle.accessory_power_w),
+        vehicle_name=vehicle.name,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# error report
+
+
+def _errors(fit: np.ndarray, true: np.ndarray, report: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+    diff = fit - true
+    scale = np.max(np.abs(true), axis=1)
+    max_abs = np.max(np.abs(diff), axis=1)
+    rel = np.where(scale > 0.0, max_abs / np.where(scale > 0.0, scale, 1.0), np.where(max_abs > 0.0, np.inf, 0.0))
+    rms = np.sqrt(np.mean(diff**2, axis=1))
+    rel = np.where(report, rel, np.nan)
+    rms_out = np.where(report, rms, np.nan)
+    overall_max = float(np.max(rel[report])) if np.any(report) else float("nan")
+    overall_rms = float(np.sqrt(np.mean(diff[report] ** 2))) if np.any(report) else float("nan")
+    return rel, rms_out, overall_max, overall_rms
+
+
+def fit_report(model: ConvexModel, vehicle: Vehicle, n_torques: int = 50) -> FitReport:
+    """Errors of ``model`` against the vehicle's maps at the nodes and midpoints (see module docstring)."""
+    nodes = model.speeds_radps
+    mids = 0.5 * (nodes[1:] + nodes[:-1])
+    w = np.concatenate([nodes, mids])
+    at_node = np.concatenate([np.ones(nodes.size, bool), np.zeros(mids.size, bool)])
+    order = np.argsort(w, kind="stable")
+    w, at_node = w[order], at_node[order]
+
+    _, t_eng, p_fuel = _engine_samples(vehicle, w, n_torques)
+    t_mach, p_elec = _machine_samples(vehicle, w, n_torques)
+    ww = w[:, None]
+    fuel_fit = model.fuel_power_w(ww, t_eng)
+    elec_fit = model.electric_power_w(ww, t_mach)
+    tol = 1e-9
+    fuel_on = (w >= model.engine_idle_speed_radps - tol) & (w <= model.engine_max_speed_radps + tol)
+    elec_on = (w > 0.0) & (w * model.speed_ratio_to_engine <= model.machine_max_speed_radps + tol)
+    f_rel, f_rms, f_max, f_rms_all = _errors(fuel_fit, p_fuel, fuel_on)
+    e_rel, e_rms, e_max, e_rms_all = _errors(elec_fit, p_elec, elec_on)
+    f_nodes = f_rel[at_node & fuel_on]
+    e_nodes = e_rel[at_node & elec_on]
+    return FitReport(
+        speeds_radps=w, at_node=at_node, fuel_max_rel_err=f_rel, fuel_rms_w=f_rms, elec_max_rel_err=e_rel,
+        elec_rms_w=e_rms, fuel_max_rel_err_overall=f_max, fuel_rms_w_overall=f_rms_all,
+        elec_max_rel_err_overall=e_max, elec_rms_w_overall=e_rms_all,
+        fuel_max_rel_err_nodes=float(np.max(f_nodes)) if f_nodes.size else float("nan"),
+        elec_max_rel_err_nodes=float(np.max(e_nodes)) if e_nodes.size else float("nan"),
+    )
+
+
+__all__ = ["COEFFICIENT_NAMES", "ConvexModel", "FitReport", "fit_convex_model", "fit_quadratic_nonneg", "fit_report",
+           "speed_grid", "RPM"]

@@ -1,0 +1,312 @@
+"""The original quasi-static plant (PAPER.md section 2, Eq. 7-17), following ``PLANT.md`` exactly.
+
+Every strategy, offline and online, is scored here. Given the demand of a step (shaft speed and
+torque from ``cycles.compute_demand``), the controls (engine on/off, engine torque, machine torque,
+friction brake) and the SoE at the start of the step, the plant saturates each command to what
+the hardware can do, flags every limit it hit, and returns fuel, battery current and next SoE.
+
+Rules, in the order they are applied (PLANT.md has the reasons):
+1. Engine. Off: no fuel, no torque, no drag (clutch open). On and idle <= w_dem <= max speed:
+   coupled, T_i clipped to [0, T_max(w)], fuel m_f(w, T_i). On below idle speed with a gear
+   engaged and the shaft turning: it idles and may drive through the slipping clutch,
+   0 <= T_i <= T_max(w_idle), fuel m_f(w_idle, T_i). On at standstill or in neutral (w_dem = 0):
+   T_i held at 0, idle fuel m_f(w_idle, 0). On above max speed: gear error, declutched at idle.
+2. Machine. w_e = k_em w_dem, T_e clipped to [T_min(w_e), T_max(w_e)]; above its max speed it
+   gives no torque (flagged).
+3. Battery. P_batt = P_e + P_aux must lie within the power reached at the current limits of the
+   terminal-voltage window and of the SoE window (the next SoE never leaves ``soe_limits``). A
+   machine torque the battery cannot supply or absorb is moved to the feasible torque nearest the
+   command (bisection on the monotone P_e(T_e)). If even that is not enough (the accessory load at
+   standstill with an empty battery), the battery power is clipped and the shortfall is flagged as
+   ``AUX_SHED``: the accessories go unsupplied rather than the battery leaving its window.
+   i = (OCV - sqrt(OCV^2 - 4 R P)) / (2 R), R = R_dis for P > 0 else R_chg; SoE' = SoE - OCV i dt / E_max.
+4. Shaft balance. r = T_dem - (k_em T_e + c T_i + T_brake), T_brake <= 0 (a positive command is
+   clipped and flagged). r > tol: unmet demand (flagged, ``demand_met`` false). r < -tol: the
+   excess goes to the friction brake (flagged ``BRAKE_ADDED``; normal when regeneration is limited).
+   tol = 1e-6 max(1, |T_dem|). A positive brake command is clipped to 0 (and shows in r).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from .errors import UserError
+from .vehicle.maps import interp_scalar
+from .vehicle.model import Battery, Vehicle
+
+# Saturation flags (bit mask, uint8 in hev_ems_msgs/PowertrainState.flags).
+ENGINE_TORQUE = 1  # engine torque command outside [0, T_max] (or engine not able to drive the shaft)
+MOTOR_TORQUE = 2  # machine torque command outside its limits (or machine overspeed)
+BATTERY_LIMIT = 4  # battery current / terminal-voltage limit moved the machine torque
+SOE_LIMIT = 8  # SoE window moved the machine torque
+UNMET_DEMAND = 16  # the shaft got less torque than demanded
+BRAKE_ADDED = 32  # more torque than demanded: the excess went to the friction brake
+GEAR_ERROR = 64  # engine on above its max speed: declutched at idle
+AUX_SHED = 128  # battery could not supply the accessory load (its limits hold regardless)
+
+FLAG_NAMES = {ENGINE_TORQUE: "engine_torque", MOTOR_TORQUE: "motor_torque", BATTERY_LIMIT: "battery_limit",
+              SOE_LIMIT: "soe_limit", UNMET_DEMAND: "unmet_demand", BRAKE_ADDED: "brake_added",
+              GEAR_ERROR: "gear_error", AUX_SHED: "aux_shed"}
+SATURATION_FLAGS = ENGINE_TORQUE | MOTOR_TORQUE | BATTERY_LIMIT | SOE_LIMIT | UNMET_DEMAND | GEAR_ERROR | AUX_SHED
+
+
+def flag_names(flags: int) -> list[str]:
+    return [name for bit, name in FLAG_NAMES.items() if flags & bit]
+
+
+def torque_tolerance_nm(torque_nm: np.ndarray | float) -> np.ndarray:
+    """PLANT.md: 1e-6 max(1, |T_dem|) N m."""
+    return 1e-6 * np.maximum(1.0, np.abs(torque_nm))
+
+
+@dataclass
+class Controls:
+    """Per-step commands (arrays of one length). T_brake <= 0 is friction braking at the shaft."""
+
+    engine_on: np.ndarray
+    engine_torque_nm: np.ndarray
+    motor_torque_nm: np.ndarray
+    brake_torque_nm: np.ndarray
+
+    @classmethod
+    def from_arrays(cls, engine_on, engine_torque_nm, motor_torque_nm, brake_torque_nm=None) -> Controls:
+        on = np.atleast_1d(np.asarray(engine_on, dtype=bool))
+        ti = np.atleast_1d(np.asarray(engine_torque_nm, dtype=float))
+        te = np.atleast_1d(np.asarray(motor_torque_nm, dtype=float))
+        tb = np.zeros_like(te) if brake_torque_nm is None else np.atleast_1d(np.asarray(brake_torque_nm, dtype=float))
+        on, ti, te, tb = np.broadcast_arrays(on, ti, te, tb)
+        return cls(on.copy(), ti.copy(), te.copy(), tb.copy())
+
+    def __len__(self) -> int:
+        return self.engine_on.size
+
+
+@dataclass
+class PlantResult:
+    """What the plant did over the steps: applied torques, fuel, battery, SoE and flags."""
+
+    engine_on: np.ndarray  # engine running (commanded on)
+    engine_coupled: np.ndarray  # engine drives the shaft (coupled or slipping): c of Eq. 6
+    engine_speed_radps: np.ndarray
+    engine_torque_nm: np.ndarray  # applied
+    motor_torque_nm: np.ndarray  # applied
+    brake_torque_nm: np.ndarray  # applied friction brake (<= 0), including the excess
+    fuel_rate_gps: np.ndarray
+    motor_power_w: np.ndarray  # P_e, electric
+    battery_power_w: np.ndarray  # P_batt = P_e + P_aux actually delivered
+    battery_current_a: np.ndarray
+    soe_start: np.ndarray
+    soe: np.ndarray  # at the end of each step
+    unmet_torque_nm: np.ndarray  # r > 0 part of the residual
+    demand_met: np.ndarray
+    flags: np.ndarray  # uint8 bit mask
+
+    def __len__(self) -> int:
+        return self.soe.size
+
+    def fuel_g(self, dt_s: np.ndarray) -> float:
+        return float(np.sum(self.fuel_rate_gps * dt_s))
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+# ---------------------------------------------------------------------------------------------
+# battery, vectorised (also used by DP)
+
+
+def battery_current_a(battery: Battery, soe: np.ndarray | float, power_w: np.ndarray | float) -> np.ndarray:
+    """Eq. 7 solved for i (the root with the smaller |i|); NaN where OCV^2 < 4 R P (infeasible)."""
+    ocv = battery.ocv_v(soe)
+    p = np.asarray(power_w, dtype=float)
+    r = battery.resistance_ohm(soe, p)
+    disc = ocv**2 - 4.0 * r * p
+    with np.errstate(invalid="ignore"):
+        return np.where(disc >= 0.0, 2.0 * p / (ocv + np.sqrt(np.maximum(disc, 0.0))), np.nan)
+
+
+def battery_current_bounds_a(battery: Battery, soe: np.ndarray | float, dt_s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    """(i_lo <= 0, i_hi >= 0): voltage window and SoE window (next SoE stays in ``soe_limits``)."""
+    i_min, i_max = battery.current_limits_a(soe)
+    ocv = battery.ocv_v(soe)
+    lo, hi = battery.soe_limits
+    k = battery.energy_j / (ocv * np.asarray(dt_s, dtype=float))
+    i_hi_soe = np.maximum((np.asarray(soe) - lo) * k, 0.0)
+    i_lo_soe = np.minimum((np.asarray(soe) - hi) * k, 0.0)
+    i_hi = np.minimum(np.minimum(i_max, i_hi_soe), ocv / (2.0 * battery.r_dis_ohm(soe)))
+    return np.maximum(i_min, i_lo_soe), i_hi
+
+
+def battery_power_w(battery: Battery, soe: np.ndarray | float, current_a: np.ndarray | float) -> np.ndarray:
+    """P_batt = OCV i - R i^2 (R by the sign of i)."""
+    i = np.asarray(current_a, dtype=float)
+    r = np.where(i > 0.0, battery.r_dis_ohm(soe), battery.r_chg_ohm(soe))
+    return battery.ocv_v(soe) * i - r * i**2
+
+
+class _ScalarPack:
+    """The battery rules of ``battery_current_bounds_a`` / Eq. 7 / Eq. 9 for one float at a time."""
+
+    def __init__(self, battery: Battery) -> None:
+        self.soc, self.ocv, self.r_dis, self.r_chg = battery.scalar_tables()
+        self.v_min, self.v_max = battery.voltage_min_v, battery.voltage_max_v
+        self.lo, self.hi = battery.soe_limits
+        self.e_max = battery.energy_j
+
+    def power_bounds(self, soe: float, dt: float) -> tuple[float, float, bool, bool]:
+        """(P_lo, P_hi, SoE window binds the charge side, SoE window binds the discharge side)."""
+        ocv = interp_scalar(self.soc, self.ocv, soe)
+        r_d = interp_scalar(self.soc, self.r_dis, soe)
+        r_c = interp_scalar(self.soc, self.r_chg, soe)
+        k = self.e_max / (ocv * dt)
+        i_hi_v = min(max((ocv - self.v_min) / r_d, 0.0), ocv / (2.0 * r_d))
+        i_lo_v = min((ocv - self.v_max) / r_c, 0.0)
+        i_hi_s = max((soe - self.lo) * k, 0.0)
+        i_lo_s = min((soe - self.hi) * k, 0.0)
+        i_hi, i_lo = min(i_hi_v, i_hi_s), max(i_lo_v, i_lo_s)
+        return ocv * i_lo - r_c * i_lo * i_lo, ocv * i_hi - r_d * i_hi * i_hi, i_lo_s > i_lo_v, i_hi_s < i_hi_v
+
+    def step(self, soe: float, power_w: float, dt: float) -> tuple[float, float]:
+        """(current, next SoE) for battery power ``power_w`` over ``dt`` (Eq. 7 and 9)."""
+        ocv = interp_scalar(self.soc, self.ocv, soe)
+        r = interp_scalar(self.soc, self.r_dis if power_w > 0 else self.r_chg, soe)
+        i = 2.0 * power_w / (ocv + math.sqrt(max(ocv * ocv - 4.0 * r * power_w, 0.0)))
+        nxt = soe - ocv * i * dt / self.e_max
+        if self.lo - 1e-12 <= nxt <= self.hi + 1e-12:  # rounding at the window's edge
+            nxt = min(max(nxt, self.lo), self.hi)
+        return i, nxt
+
+
+def _solve_torque(pe, w_e: float, p_target: float, t_lo: float, t_hi: float) -> float:
+    """Machine torque in [t_lo, t_hi] with electric power ``p_target`` (P_e is increasing in T).
+
+    Returns the end of the interval when the target is outside what the interval reaches, else the
+    bisection point on the side that keeps P_e <= target when that is the binding side.
+    """
+    if pe(w_e, t_lo) >= p_target:
+        return t_lo
+    if pe(w_e, t_hi) <= p_target:
+        return t_hi
+    for _ in range(60):
+        mid = 0.5 * (t_lo + t_hi)
+        if pe(w_e, mid) > p_target:
+            t_hi = mid
+        else:
+            t_lo = mid
+        if t_hi - t_lo < 1e-9:
+            break
+    return t_lo
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+class Plant:
+    """The quasi-static plant of one vehicle. ``simulate`` runs whole trajectories, ``step`` one step."""
+
+    def __init__(self, vehicle: Vehicle) -> None:
+        self.vehicle = vehicle
+        self._pack = _ScalarPack(vehicle.battery)
+
+    # -- stage 1 and 2: engine and machine, no SoE dependence, vectorised over steps --------------
+    def _engine(self, w_dem, gear, on, ti_cmd):
+        eng = self.vehicle.engine
+        w_idle, w_max = eng.idle_speed_radps, eng.max_speed_radps
+        coupled_range = (w_dem >= w_idle) & (w_dem <= w_max)
+        slipping = on & (w_dem > 0.0) & (w_dem < w_idle) & (gear > 0)
+        coupled = on & coupled_range
+        gear_error = on & (w_dem > w_max)
+        w_eng = np.where(coupled, w_dem, w_idle)
+        t_max = np.where(coupled | slipping, eng.max_torque_nm(w_eng), 0.0)
+        drives = coupled | slipping
+        ti = np.where(drives, np.clip(ti_cmd, 0.0, t_max), 0.0)
+        tol = torque_tolerance_nm(ti_cmd)
+        flags = np.where(on & (np.abs(ti - ti_cmd) > tol), ENGINE_TORQUE, 0) | np.where(gear_error, GEAR_ERROR, 0)
+        fuel = np.where(on, eng.fuel_rate_gps(w_eng, ti), 0.0)
+        return ti, drives, np.where(on, w_eng, 0.0), fuel, flags
+
+    def _machine_limits(self, w_dem):
+        m = self.vehicle.machine
+        w_e = m.speed_ratio_to_engine * w_dem
+        over = w_e > m.max_speed_radps
+        return w_e, np.where(over, 0.0, m.min_torque_nm(w_e)), np.where(over, 0.0, m.max_torque_nm(w_e))
+
+    def simulate(self, demand, controls: Controls, soe0: float, start: int = 0) -> PlantResult:
+        """Apply ``controls`` to steps ``start .. start+len(controls)-1`` of ``demand`` from SoE ``soe0``."""
+        veh = self.vehicle
+        bat = veh.battery
+        n = len(controls)
+        sl = slice(start, start + n)
+        w_dem = np.asarray(demand.shaft_speed_radps[sl], dtype=float)
+        t_dem = np.asarray(demand.shaft_torque_nm[sl], dtype=float)
+        gear = np.asarray(demand.gear[sl])
+        dt = np.asarray(demand.dt_s[sl], dtype=float)
+        if w_dem.size != n:
+            raise UserError(f"controls have {n} steps but the demand has only {w_dem.size} from step {start}")
+        lo, hi = bat.soe_limits
+        if not (lo - 1e-9 <= soe0 <= hi + 1e-9):
+            raise UserError(f"initial SoE {soe0} outside the battery's soe_limits [{lo}, {hi}]")
+        on = controls.engine_on.astype(bool)
+        ti, drives, w_eng, fuel, flags = self._engine(w_dem, gear, on, controls.engine_torque_nm)
+        w_e, te_min, te_max = self._machine_limits(w_dem)
+        te_cmd = controls.motor_torque_nm
+        te = np.clip(te_cmd, te_min, te_max)
+        flags = flags | np.where(np.abs(te - te_cmd) > torque_tolerance_nm(te_cmd), MOTOR_TORQUE, 0)
+        p_e = veh.machine.electric_power_w(w_e, te)
+        p_aux = veh.accessory_power_w
+
+        # -- stage 3: battery, sequential in SoE (scalar Python: ~10x faster than numpy per step) ----
+        soe_start = np.empty(n)
+        soe_end = np.empty(n)
+        current = np.empty(n)
+        p_batt = p_e + p_aux
+        pack = self._pack
+        pe_scalar = veh.machine.electric_power_w_scalar
+        soe = float(soe0)
+        flags = flags.astype(np.int64)
+        for k in range(n):
+            soe_start[k] = soe
+            p_lo, p_hi, soe_lo_binds, soe_hi_binds = pack.power_bounds(soe, float(dt[k]))
+            pb = float(p_batt[k])
+            if pb > p_hi or pb < p_lo:
+                discharging = pb > p_hi
+                target = p_hi if discharging else p_lo
+                flags[k] |= SOE_LIMIT if (soe_hi_binds if discharging else soe_lo_binds) else BATTERY_LIMIT
+                if discharging:
+                    te[k] = _solve_torque(pe_scalar, float(w_e[k]), target - p_aux, float(te_min[k]), float(te[k]))
+                else:
+                    te[k] = _solve_torque(pe_scalar, float(w_e[k]), target - p_aux, float(te[k]), float(te_max[k]))
+                p_e[k] = pe_scalar(float(w_e[k]), float(te[k]))
+                pb = p_e[k] + p_aux
+                if pb > p_hi + 1e-9 or pb < p_lo - 1e-9:
+                    flags[k] |= AUX_SHED
+                    pb = min(max(pb, p_lo), p_hi)
+                p_batt[k] = pb
+            i, soe = pack.step(soe, pb, float(dt[k]))
+            current[k] = i
+            soe_end[k] = soe
+
+        # -- stage 4: shaft balance ------------------------------------------------------------------
+        k_em = veh.machine.speed_ratio_to_engine
+        tb_cmd = controls.brake_torque_nm
+        tb = np.minimum(tb_cmd, 0.0)
+        tol = torque_tolerance_nm(t_dem)
+        resid = t_dem - (k_em * te + np.where(drives, ti, 0.0) + tb)
+        excess = resid < -tol
+        tb = np.where(excess, tb + resid, tb)
+        unmet = np.where(resid > tol, resid, 0.0)
+        flags |= np.where(excess, BRAKE_ADDED, 0) | np.where(resid > tol, UNMET_DEMAND, 0)
+        return PlantResult(
+            engine_on=on, engine_coupled=drives, engine_speed_radps=w_eng, engine_torque_nm=ti,
+            motor_torque_nm=te, brake_torque_nm=tb, fuel_rate_gps=fuel, motor_power_w=p_e,
+            battery_power_w=p_batt, battery_current_a=current, soe_start=soe_start, soe=soe_end,
+            unmet_torque_nm=unmet, demand_met=unmet == 0.0, flags=flags.astype(np.uint8),
+        )
+
+    def step(self, demand, k: int, soe: float, engine_on: bool, engine_torque_nm: float,
+             motor_torque_nm: float, brake_torque_nm: float = 0.0) -> PlantResult:
+        """One step ``k`` of ``demand`` from ``soe``: the same rules as ``simulate`` (length-1 result)."""
+        controls = Controls.from_arrays([engine_on], [engine_torque_nm], [motor_torque_nm], [brake_torque_nm])
+        return self.simulate(demand, controls, soe, start=k)

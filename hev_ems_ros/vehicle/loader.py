@@ -1,0 +1,428 @@
+"""Load and validate vehicle definitions (YAML ``format: hev-ems/vehicle-1`` + CSV long tables).
+
+A component is given either by map files (CSV next to the YAML, units in the column names, extra
+columns ignored) or by a parametric model (``model: willans`` etc., see ``parametric.py`` and
+docs/VEHICLE.md), which is turned into the same tables. Every problem raises ``InputFileError``
+naming the file, the field or row, and the reason.
+
+Map handling (PLANT.md is the reference):
+- Engine fuel map: the grid may extend above the full-load curve; those nodes are kept as
+  interpolation neighbours only (the plant never operates above T_max(w)). Torque below the grid is
+  extrapolated linearly, floored at 0 g/s.
+- Machine efficiency map: the 0 rpm row and the T = 0 column are dropped (not physical in most data
+  sets); motoring and generating use their own sub-grids on |T|. A map with only one torque sign
+  serves both. Values must lie in (0, 1] on the points kept; the plant floors eta at 0.5.
+- Gearbox efficiency map: optional, used only with ``use_efficiency_map: true``; values in [0, 1],
+  floored at 0.5 when used (spin-loss points near T = 0 are 0 in ADVISOR data).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from ..errors import InputFileError, UserError
+from .maps import Curve, Grid
+from .model import RPM, Battery, Body, ElectricMachine, Engine, Transmission, Vehicle
+
+FORMAT = "hev-ems/vehicle-1"
+DATA_DIR = Path(__file__).parent / "data"
+DEFAULT_VEHICLE = "default"
+ETA_FLOOR = 0.5
+
+Tables = dict[str, np.ndarray]
+
+
+# ---------------------------------------------------------------------------------------------
+# small readers with precise errors
+
+
+def read_table(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()) -> Tables:
+    """Read a CSV long table; return the named columns as float arrays (extra columns ignored)."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise InputFileError(path, "file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read: {exc}") from None
+    return parse_table(text, path, columns, optional)
+
+
+def parse_table(text: str, path: Path | str, columns: tuple[str, ...], optional: tuple[str, ...] = ()) -> Tables:
+    rows = list(csv.reader(io.StringIO(text)))
+    rows = [r for r in rows if any(c.strip() for c in r)]
+    if not rows:
+        raise InputFileError(path, "empty file (expected a header with " + ",".join(columns) + ")")
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in columns if c not in header]
+    if missing:
+        raise InputFileError(path, f"missing column(s) {', '.join(missing)}; the header has {', '.join(header)}")
+    wanted = list(columns) + [c for c in optional if c in header]
+    idx = {c: header.index(c) for c in wanted}
+    if len(rows) < 2:
+        raise InputFileError(path, "no data rows")
+    out = {c: np.empty(len(rows) - 1) for c in wanted}
+    for r, row in enumerate(rows[1:], start=2):
+        for c in wanted:
+            cell = row[idx[c]].strip() if idx[c] < len(row) else ""
+            try:
+                value = float(cell)
+            except ValueError:
+                raise InputFileError(path, f"not a number: {cell!r}", field=f"row {r}, column {c}") from None
+            if not math.isfinite(value):
+                raise InputFileError(path, f"{cell!r} is not a finite number", field=f"row {r}, column {c}")
+            out[c][r - 2] = value
+    return out
+
+
+class _Section:
+    """Typed access to one YAML section with errors naming ``section.field``."""
+
+    def __init__(self, data: Any, name: str, path: Path | str) -> None:
+        if not isinstance(data, Mapping):
+            raise InputFileError(path, "missing or not a mapping", field=name)
+        self.data, self.name, self.path = data, name, path
+
+    def _field(self, key: str) -> str:
+        return f"{self.name}.{key}"
+
+    def has(self, key: str) -> bool:
+        return key in self.data and self.data[key] is not None
+
+    def number(self, key: str, default: float | None = None, *, positive: bool = False,
+               non_negative: bool = False, unit_interval: bool = False) -> float:
+        if not self.has(key):
+            if default is None:
+                raise InputFileError(self.path, "required field is missing", field=self._field(key))
+            return float(default)
+        raw = self.data[key]
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+            raise InputFileError(self.path, f"expected a number, got {raw!r}", field=self._field(key))
+        value = float(raw)
+        if not math.isfinite(value):
+            raise InputFileError(self.path, f"{raw!r} is not finite", field=self._field(key))
+        if positive and value <= 0:
+            raise InputFileError(self.path, f"must be > 0, got {raw}", field=self._field(key))
+        if non_negative and value < 0:
+            raise InputFileError(self.path, f"must be >= 0, got {raw}", field=self._field(key))
+        if unit_interval and not 0 < value <= 1:
+            raise InputFileError(self.path, f"must be in (0, 1], got {raw}", field=self._field(key))
+        return value
+
+    def numbers(self, key: str, length: int | None = None) -> list[float]:
+        raw = self.data.get(key)
+        if not isinstance(raw, (list, tuple)) or not raw:
+            raise InputFileError(self.path, "expected a non-empty list of numbers", field=self._field(key))
+        if length is not None and len(raw) != length:
+            raise InputFileError(self.path, f"expected {length} numbers, got {len(raw)}", field=self._field(key))
+        out = []
+        for v in raw:
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+                raise InputFileError(self.path, f"not a finite number: {v!r}", field=self._field(key))
+            out.append(float(v))
+        return out
+
+    def file(self, key: str) -> Path:
+        raw = self.data.get(key)
+        if not isinstance(raw, str) or not raw:
+            raise InputFileError(self.path, "expected a CSV file name", field=self._field(key))
+        return Path(self.path).parent / raw
+
+
+# ---------------------------------------------------------------------------------------------
+# tables -> maps
+
+
+def _grid(t: Tables, xkey: str, ykey: str, zkey: str, path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A long table on a full rectangular grid -> (x axis, y axis, z[x, y])."""
+    x_axis, y_axis = np.unique(t[xkey]), np.unique(t[ykey])
+    n = t[xkey].size
+    if x_axis.size < 2 or y_axis.size < 2:
+        raise InputFileError(path, f"a map needs at least 2 values of {xkey} and of {ykey}")
+    if n != x_axis.size * y_axis.size:
+        raise InputFileError(
+            path, f"not a full grid: {n} rows for {x_axis.size} {xkey} x {y_axis.size} {ykey} values "
+            "(duplicated or missing points)")
+    i = np.searchsorted(x_axis, t[xkey])
+    j = np.searchsorted(y_axis, t[ykey])
+    z = np.full((x_axis.size, y_axis.size), np.nan)
+    z[i, j] = t[zkey]
+    if np.isnan(z).any():
+        raise InputFileError(path, f"duplicated ({xkey}, {ykey}) points: the grid is incomplete")
+    return x_axis, y_axis, z
+
+
+def _curve(t: Tables, xkey: str, ykey: str, path: Path | str) -> Curve:
+    x = t[xkey]
+    if x.size < 1:
+        raise InputFileError(path, "no rows")
+    d = np.diff(x)
+    if np.any(d <= 0):
+        r = int(np.argmax(d <= 0)) + 3  # data row number of the offending value (header = row 1)
+        raise InputFileError(path, "must be strictly increasing (sorted, no duplicates)", field=f"row {r}, column {xkey}")
+    return Curve(x * RPM if xkey == "speed_rpm" else x, t[ykey].copy())
+
+
+def _engine(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Engine:
+    if sec.has("model"):
+        from . import parametric
+
+        built = parametric.engine_tables(sec.data, str(yaml_path))
+        fuel, lim = built["fuel_map"], built["torque_limits"]
+        fuel_src = lim_src = f"{yaml_path} (engine.model: {sec.data['model']})"
+    else:
+        fuel_src, lim_src = sec.file("fuel_map"), sec.file("torque_limits")
+        fuel = read_table(fuel_src, ("speed_rpm", "torque_nm", "fuel_gps"))
+        lim = read_table(lim_src, ("speed_rpm", "max_torque_nm"))
+    tables["engine.fuel_map"], tables["engine.torque_limits"] = fuel, lim
+    if np.any(fuel["fuel_gps"] < 0):
+        r = int(np.argmax(fuel["fuel_gps"] < 0)) + 2
+        raise InputFileError(fuel_src, "negative fuel flow", field=f"row {r}, column fuel_gps")
+    if np.any(fuel["speed_rpm"] < 0):
+        raise InputFileError(fuel_src, "negative speed", field="speed_rpm")
+    ws, ts, z = _grid(fuel, "speed_rpm", "torque_nm", "fuel_gps", fuel_src)
+    max_t = _curve(lim, "speed_rpm", "max_torque_nm", lim_src)
+    if np.any(max_t.y <= 0):
+        raise InputFileError(lim_src, "full-load torque must be > 0", field="max_torque_nm")
+    idle = sec.number("idle_speed_rpm", positive=True) * RPM
+    vmax = sec.number("max_speed_rpm", positive=True) * RPM
+    if vmax <= idle:
+        raise InputFileError(yaml_path, "must be above engine.idle_speed_rpm", field="engine.max_speed_rpm")
+    return Engine(
+        fuel_map=Grid(ws * RPM, ts, z, y_rule="linear", floor=0.0),
+        max_torque=max_t,
+        idle_speed_radps=idle,
+        max_speed_radps=vmax,
+        fuel_lhv_j_per_g=sec.number("fuel_lhv_j_per_g", positive=True),
+        fuel_density_g_per_l=sec.number("fuel_density_g_per_l", positive=True),
+    )
+
+
+def _machine(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> ElectricMachine:
+    if sec.has("model"):
+        from . import parametric
+
+        built = parametric.machine_tables(sec.data, str(yaml_path))
+        eff, lim = built.get("efficiency_map"), built["torque_limits"]
+        loss = built.get("loss_map")
+        map_src = lim_src = f"{yaml_path} (electric_machine.model: {sec.data['model']})"
+    else:
+        lim_src = sec.file("torque_limits")
+        lim = read_table(lim_src, ("speed_rpm", "max_torque_nm", "min_torque_nm"))
+        eff = loss = None
+        if sec.has("efficiency_map"):
+            map_src = sec.file("efficiency_map")
+            eff = read_table(map_src, ("speed_rpm", "torque_nm", "efficiency"))
+        elif sec.has("loss_map"):
+            map_src = sec.file("loss_map")
+            loss = read_table(map_src, ("speed_rpm", "torque_nm", "loss_w"))
+        else:
+            raise InputFileError(yaml_path, "give efficiency_map or loss_map (or a model)", field="electric_machine")
+    tables["electric_machine.torque_limits"] = lim
+    max_t = _curve(lim, "speed_rpm", "max_torque_nm", lim_src)
+    min_t = _curve(lim, "speed_rpm", "min_torque_nm", lim_src)
+    if np.any(max_t.y <= 0) or np.any(min_t.y > 0):
+        raise InputFileError(lim_src, "need max_torque_nm > 0 and min_torque_nm <= 0 at every speed")
+    eta_m = eta_g = loss_grid = None
+    if eff is not None:
+        tables["electric_machine.efficiency_map"] = eff
+        keep = (eff["speed_rpm"] != 0.0) & (eff["torque_nm"] != 0.0)
+        bad = keep & ~((eff["efficiency"] > 0) & (eff["efficiency"] <= 1))
+        if np.any(bad):
+            r = int(np.argmax(bad)) + 2
+            raise InputFileError(map_src, f"efficiency {eff['efficiency'][r - 2]} outside (0, 1]", field=f"row {r}, column efficiency")
+        # Check the full table is a grid first (sorted/duplicated axes), then split by sign.
+        _grid(eff, "speed_rpm", "torque_nm", "efficiency", map_src)
+        grids = {}
+        for sign in (1.0, -1.0):
+            sel = keep & (np.sign(eff["torque_nm"]) == sign)
+            if np.count_nonzero(sel) == 0:
+                continue
+            sub = {k: v[sel] for k, v in eff.items()}
+            sub["torque_nm"] = np.abs(sub["torque_nm"])
+            w, t, z = _grid(sub, "speed_rpm", "torque_nm", "efficiency", map_src)
+            grids[sign] = Grid(w * RPM, t, z, y_rule="clip", floor=ETA_FLOOR)
+        if not grids:
+            raise InputFileError(map_src, "no points left after dropping the 0 rpm row and T = 0 column")
+        eta_m = grids.get(1.0, grids.get(-1.0))
+        eta_g = grids.get(-1.0, grids.get(1.0))
+    else:
+        tables["electric_machine.loss_map"] = loss
+        if np.any(loss["loss_w"] < 0):
+            raise InputFileError(map_src, "negative loss", field="loss_w")
+        w, t, z = _grid(loss, "speed_rpm", "torque_nm", "loss_w", map_src)
+        loss_grid = Grid(w * RPM, t, z, y_rule="clip")
+    return ElectricMachine(
+        speed_ratio_to_engine=sec.number("speed_ratio_to_engine", 1.0, positive=True),
+        max_speed_radps=sec.number("max_speed_rpm", positive=True) * RPM,
+        max_torque=max_t,
+        min_torque=min_t,
+        eta_motoring=eta_m,
+        eta_generating=eta_g,
+        loss_map=loss_grid,
+    )
+
+
+def _battery(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Battery:
+    cols = ("soc", "ocv_v", "r_dis_ohm", "r_chg_ohm")
+    if sec.has("model"):
+        from . import parametric
+
+        built = parametric.battery_tables(sec.data, str(yaml_path))
+        t, src = built["table"], f"{yaml_path} (battery.model: {sec.data['model']})"
+    else:
+        src = sec.file("table")
+        t = read_table(src, cols)
+    tables["battery.table"] = t
+    soc = t["soc"]
+    if np.any(np.diff(soc) <= 0):
+        raise InputFileError(src, "must be strictly increasing (sorted, no duplicates)", field="soc")
+    if soc[0] < 0 or soc[-1] > 1:
+        raise InputFileError(src, "soc values must lie in [0, 1]", field="soc")
+    for c in cols[1:]:
+        if np.any(t[c] <= 0):
+            raise InputFileError(src, "must be > 0", field=c)
+    lo_v, hi_v = sec.numbers("module_voltage_limits_v", 2)
+    lo_s, hi_s = sec.numbers("soe_limits", 2)
+    if not 0 < lo_v < hi_v:
+        raise InputFileError(yaml_path, "need 0 < min < max", field="battery.module_voltage_limits_v")
+    if not 0 <= lo_s < hi_s <= 1:
+        raise InputFileError(yaml_path, "need 0 <= min < max <= 1", field="battery.soe_limits")
+    n = sec.number("modules_in_series", positive=True)
+    if n != int(n):
+        raise InputFileError(yaml_path, "must be a whole number", field="battery.modules_in_series")
+    return Battery(
+        module_soc=soc.copy(), module_ocv_v=t["ocv_v"].copy(), module_r_dis_ohm=t["r_dis_ohm"].copy(),
+        module_r_chg_ohm=t["r_chg_ohm"].copy(), modules_in_series=int(n),
+        capacity_ah=sec.number("capacity_ah", positive=True),
+        module_voltage_limits_v=(lo_v, hi_v), soe_limits=(lo_s, hi_s),
+    )
+
+
+def _transmission(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Transmission:
+    ratios = sec.numbers("gear_ratios")
+    if any(r <= 0 for r in ratios):
+        raise InputFileError(yaml_path, "ratios must be > 0", field="transmission.gear_ratios")
+    eta = sec.number("nominal_efficiency", unit_interval=True)
+    use_map = bool(sec.data.get("use_efficiency_map", False))
+    maps = None
+    if sec.has("efficiency_map") and use_map:
+        src = sec.file("efficiency_map")
+        t = read_table(src, ("gear", "output_speed_rad_s", "output_torque_nm", "efficiency"))
+        tables["transmission.efficiency_map"] = t
+        if np.any((t["efficiency"] < 0) | (t["efficiency"] > 1)):
+            raise InputFileError(src, "efficiency outside [0, 1]", field="efficiency")
+        grids = []
+        for g in range(1, len(ratios) + 1):
+            sel = t["gear"] == g
+            if not np.any(sel):
+                raise InputFileError(src, f"no rows for gear {g}", field="gear")
+            sub = {k: v[sel] for k, v in t.items()}
+            w, tq, z = _grid(sub, "output_speed_rad_s", "output_torque_nm", "efficiency", src)
+            grids.append(Grid(w, tq, z, y_rule="clip", floor=ETA_FLOOR))
+        maps = tuple(grids)
+    rule = sec.data.get("shift_rule", "default")
+    if rule != "default":
+        raise InputFileError(yaml_path, f"unknown shift rule {rule!r}; known: default", field="transmission.shift_rule")
+    return Transmission(tuple(ratios), eta, maps, use_map and maps is not None, rule)
+
+
+# ---------------------------------------------------------------------------------------------
+# public
+
+
+def vehicle_from_dict(data: Any, path: Path | str) -> Vehicle:
+    """Build a validated Vehicle from parsed YAML; CSV names are relative to ``path``'s folder."""
+    path = Path(path)
+    if not isinstance(data, Mapping):
+        raise InputFileError(path, "not a YAML mapping (expected format: hev-ems/vehicle-1 and sections)")
+    fmt = data.get("format")
+    if fmt != FORMAT:
+        raise InputFileError(path, f"expected {FORMAT!r}, got {fmt!r}", field="format")
+    body_s = _Section(data.get("body"), "body", path)
+    body = Body(
+        mass_kg=body_s.number("mass_kg", positive=True),
+        wheel_radius_m=body_s.number("wheel_radius_m", positive=True),
+        drag_coefficient=body_s.number("drag_coefficient", non_negative=True),
+        frontal_area_m2=body_s.number("frontal_area_m2", non_negative=True),
+        air_density_kg_m3=body_s.number("air_density_kg_m3", 1.2, positive=True),
+        rolling_resistance_coeff=body_s.number("rolling_resistance_coeff", 0.009, non_negative=True),
+        gravity_mps2=body_s.number("gravity_mps2", 9.81, positive=True),
+    )
+    tables: dict[str, Tables] = {}
+    transmission = _transmission(_Section(data.get("transmission"), "transmission", path), path, tables)
+    engine = _engine(_Section(data.get("engine"), "engine", path), path, tables)
+    machine = _machine(_Section(data.get("electric_machine"), "electric_machine", path), path, tables)
+    battery = _battery(_Section(data.get("battery"), "battery", path), path, tables)
+    acc = data.get("accessories") or {}
+    accessory_w = _Section(acc, "accessories", path).number("electrical_load_w", 0.0, non_negative=True)
+    name = data.get("name") or path.stem
+    return Vehicle(str(name), str(data.get("description", "")), body, transmission, engine, machine, battery,
+                   accessory_w, str(path), dict(data))
+
+
+def builtin_vehicle_names() -> list[str]:
+    return sorted(p.stem for p in DATA_DIR.glob("*.yaml"))
+
+
+def load_vehicle(spec: str | Path | None = None) -> Vehicle:
+    """Load a vehicle: None or a built-in name (``default``) or a path to a YAML file."""
+    spec = DEFAULT_VEHICLE if spec is None else spec
+    path = Path(spec)
+    if path.suffix.lower() not in (".yaml", ".yml"):
+        builtin = DATA_DIR / f"{spec}.yaml"
+        if not builtin.exists():
+            raise UserError(f"unknown vehicle {str(spec)!r}: give a YAML file or one of {', '.join(builtin_vehicle_names())}")
+        path = builtin
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputFileError(path, "file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read: {exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise InputFileError(path, f"invalid YAML: {exc}".replace("\n", " ")) from None
+    vehicle = vehicle_from_dict(data, path)
+    if path.parent == DATA_DIR:
+        object.__setattr__(vehicle, "source", f"builtin:{path.stem}")
+    return vehicle
+
+
+def default_vehicle() -> Vehicle:
+    return load_vehicle(DEFAULT_VEHICLE)
+
+
+_FILE_FIELDS = (("transmission", "efficiency_map"), ("engine", "fuel_map"), ("engine", "torque_limits"),
+                ("electric_machine", "efficiency_map"), ("electric_machine", "loss_map"),
+                ("electric_machine", "torque_limits"), ("battery", "table"))
+
+
+def vehicle_files(vehicle: Vehicle) -> dict[str, bytes]:
+    """The vehicle's YAML and every CSV it names, as bytes keyed by file name (for self-contained bags)."""
+    if vehicle.source.startswith("builtin:"):
+        yaml_path = DATA_DIR / f"{vehicle.source.split(':', 1)[1]}.yaml"
+    else:
+        yaml_path = Path(vehicle.source)
+    files = {yaml_path.name: yaml_path.read_bytes()}
+    for section, key in _FILE_FIELDS:
+        name = (vehicle.definition.get(section) or {}).get(key)
+        if isinstance(name, str) and (yaml_path.parent / name).is_file():
+            files[name] = (yaml_path.parent / name).read_bytes()
+    return files
+
+
+def load_vehicle_from_files(files: Mapping[str, bytes], yaml_name: str, directory: Path) -> Vehicle:
+    """Write ``files`` (from ``vehicle_files``) into ``directory`` and load ``yaml_name`` from there."""
+    directory.mkdir(parents=True, exist_ok=True)
+    for name, data in files.items():
+        target = directory / Path(name).name
+        target.write_bytes(data)
+    return load_vehicle(directory / Path(yaml_name).name)
