@@ -85,7 +85,9 @@ def bundled_cycle_names() -> tuple[str, ...]:
 
 
 def _looks_like_path(text: str) -> bool:
-    return text.lower().endswith(".csv") or "/" in text or "\\" in text or Path(text).is_file()
+    if text.lower().endswith(".csv") or "/" in text or "\\" in text:
+        return True
+    return text.strip().lower().replace("-", "_") not in BUNDLED_CYCLES and Path(text).is_file()
 
 
 def load_cycle(name_or_path: str | Path) -> Cycle:

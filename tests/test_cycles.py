@@ -385,3 +385,19 @@ def test_cli_bad_file_exit_2(capsys, tmp_path):
     err = capsys.readouterr().err
     assert "negative speed" in err and "line 3" in err and str(path) in err
     assert "Traceback" not in err
+
+
+def test_bundled_dir_falls_back_to_installed_share(monkeypatch, tmp_path):
+    import sys
+
+    import hev_ems_ros.cycles as cycles_module
+
+    monkeypatch.setattr(cycles_module, "__file__", str(tmp_path / "site" / "hev_ems_ros" / "cycles.py"))
+    monkeypatch.setattr(sys, "prefix", str(tmp_path / "prefix"))
+    share = tmp_path / "prefix" / "share" / "hev-ems" / "cycles"
+    assert cycles_module.bundled_cycles_dir() == share
+    with pytest.raises(UserError, match="not found"):
+        load_cycle("udds")
+    share.mkdir(parents=True)
+    (share / "udds.csv").write_text("time_s,speed_kmh\n0,0\n1,3.6\n")
+    assert load_cycle("udds").samples == 2

@@ -133,10 +133,10 @@ WILLANS_PARAMS: dict[str, Param] = {
     "cylinders": Param(4, positive=True, integer=True, high=16),
     "stroke_mm": Param(None, positive=True, high=300.0),  # None: bore = stroke
     # Willans efficiency e = e0 + e1 c_m + e2 c_m^2 - e_load p_mf (c_m in m/s, p_mf in bar).
-    "efficiency_coeffs": Param((0.405, 0.0085, -0.00045), length=3),
-    "efficiency_load_coeff_per_bar": Param(0.0012, high=0.05),
+    "efficiency_coeffs": Param((0.42, 0.016, -0.0009), length=3),
+    "efficiency_load_coeff_per_bar": Param(0.0025, high=0.05),
     # Friction mean effective pressure p_me0 = k0 + k1 c_m + k2 c_m^2 in bar.
-    "friction_pme_coeffs_bar": Param((0.75, 0.05, 0.006), length=3),
+    "friction_pme_coeffs_bar": Param((1.15, 0.03, 0.004), length=3),
     # Full-load bmep curve.
     "bmep_max_bar": Param(11.5, positive=True, high=40.0),
     "peak_torque_speed_rpm": Param(4200.0, positive=True),
@@ -238,10 +238,10 @@ PM_PARAMS: dict[str, Param] = {
     "max_power_kw": Param(positive=True, high=1000.0),
     "base_speed_rpm": Param(2500.0, positive=True),
     # Losses as fractions of the rated power P_r = T_max w_base (size-independent shape).
-    "copper_loss_fraction": Param(0.035, high=1.0),  # k_c T_max^2 / P_r
-    "iron_loss_fraction": Param(0.012, high=1.0),  # k_i w_base^1.5 / P_r
-    "windage_loss_fraction": Param(0.008, high=1.0),  # k_w w_max^2 / P_r
-    "inverter_loss_fraction": Param(0.004, high=1.0),  # P_inv / P_r
+    "copper_loss_fraction": Param(0.05, high=1.0),  # k_c T_max^2 / P_r
+    "iron_loss_fraction": Param(0.015, high=1.0),  # k_i w_base^1.5 / P_r
+    "windage_loss_fraction": Param(0.01, high=1.0),  # k_w w_max^2 / P_r
+    "inverter_loss_fraction": Param(0.006, high=1.0),  # P_inv / P_r
     "efficiency_floor": Param(0.5, positive=True, high=0.99),
     "map_speed_points": Param(20, integer=True, low=4, high=200),
     "map_torque_points": Param(10, integer=True, low=2, high=200),  # per sign
@@ -330,7 +330,7 @@ MACHINE_MODELS: dict[str, Callable] = {"pm_losses": _pm_tables}
 LI_ION_PARAMS: dict[str, Param] = {
     "cells_in_series_per_module": Param(positive=True, integer=True, high=1000),
     # Cell OCV(s) = v0 + v1 s + v2 s^2 + v3 s^3 - a exp(-s / w), s = state of charge in [0, 1].
-    "cell_ocv_poly_v": Param((3.42, 1.05, -1.12, 0.86), length=4),
+    "cell_ocv_poly_v": Param((3.42, 1.05, -1.12, 0.85), length=4),
     "cell_ocv_knee_v": Param(0.42),
     "cell_ocv_knee_width": Param(0.03, positive=True, high=0.5),
     # Cell resistance R(s) = r_mid (1 + rise_low exp(-s / w) + rise_high exp(-(1 - s) / w)).
@@ -481,3 +481,24 @@ def battery_figures(result: dict) -> dict:
         "r_dis_mid_ohm": float(n * np.interp(0.5, soc, tab["r_dis_ohm"])),
         "r_chg_mid_ohm": float(n * np.interp(0.5, soc, tab["r_chg_ohm"])),
     }
+
+
+def default_figures() -> dict:
+    """The figures of merit of the built-in default vehicle's parametric components (docs/VEHICLE.md)."""
+    from pathlib import Path
+
+    import yaml
+
+    path = Path(__file__).parent / "data" / "default.yaml"
+    data = yaml.safe_load(path.read_text())
+    return {
+        "engine": engine_figures(engine_tables(data["engine"], str(path)), float(data["engine"]["fuel_lhv_j_per_g"])),
+        "electric_machine": machine_figures(machine_tables(data["electric_machine"], str(path))),
+        "battery": battery_figures(battery_tables(data["battery"], str(path))),
+    }
+
+
+if __name__ == "__main__":  # python -m hev_ems_ros.vehicle.parametric: print the default vehicle's figures
+    import json
+
+    print(json.dumps(default_figures(), indent=2))

@@ -4,7 +4,7 @@
 # crankshaft, clutch and 5-speed manual gearbox behind them), as in the paper.
 format: hev-ems/vehicle-1
 name: hev_ems_compact
-description: "hev-ems compact parallel HEV: 1.5 L Willans-line gasoline engine (78 kW), 25 kW PM machine on the crankshaft, 1.4 kWh Li-ion pack, 5-speed manual"
+description: "hev-ems compact parallel HEV: 1.5 L Willans-line gasoline engine (78 kW), 25 kW PM machine on the crankshaft, 1.5 kWh Li-ion pack, 5-speed manual"
 
 body:
   mass_kg: 1350                         # test mass incl. driver and load
@@ -40,10 +40,10 @@ electric_machine:
   model: pm_losses                      # PM synchronous machine + inverter
   max_power_kw: 25
   base_speed_rpm: 2500                  # -> 95.5 N m constant torque up to 2500 rpm
-  copper_loss_fraction: 0.035           # loss terms as fractions of the rated power (docs/VEHICLE.md)
-  iron_loss_fraction: 0.012
-  windage_loss_fraction: 0.008
-  inverter_loss_fraction: 0.004
+  copper_loss_fraction: 0.05            # loss terms as fractions of the rated power (docs/VEHICLE.md)
+  iron_loss_fraction: 0.015
+  windage_loss_fraction: 0.01
+  inverter_loss_fraction: 0.006
   speed_ratio_to_engine: 1.0
   max_speed_rpm: 6500
 

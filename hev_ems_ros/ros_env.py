@@ -1,0 +1,184 @@
+"""ROS 2 environment of hev-ems: DDS scope, topic names and QoS profiles (single source of truth).
+
+Nothing here imports rclpy at module import time: ``hev-ems solve``/``fit``/``check`` work without ROS.
+
+DDS scope: by default every run of ours stays on this machine. ``ensure_local_dds()`` (call it before
+``rclpy.init``) sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and ``ROS_DOMAIN_ID=42`` unless the
+user has set them. For a multi-host setup export e.g. ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` (and
+the same ``ROS_DOMAIN_ID`` on every host) before starting. ``ROS_LOCALHOST_ONLY`` no longer exists in
+ROS 2 Kilted and is ignored there.
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+from dataclasses import dataclass
+from typing import Any
+
+DEFAULT_DOMAIN_ID = 42
+DEFAULT_DISCOVERY_RANGE = "LOCALHOST"
+
+TOPIC_DEMAND = "/hev/demand"
+TOPIC_TORQUE_SPLIT = "/hev/torque_split"
+TOPIC_STATE = "/hev/state"
+TOPIC_CLOCK = "/clock"
+TOPIC_DIAGNOSTICS = "/diagnostics"
+
+TYPE_DEMAND = "hev_ems_msgs/msg/PowertrainDemand"
+TYPE_TORQUE_SPLIT = "hev_ems_msgs/msg/TorqueSplit"
+TYPE_STATE = "hev_ems_msgs/msg/PowertrainState"
+TYPE_CLOCK = "rosgraph_msgs/msg/Clock"
+TYPE_DIAGNOSTICS = "diagnostic_msgs/msg/DiagnosticArray"
+
+# rmw's "infinite" duration (RMW_DURATION_INFINITE = INT64_MAX ns), as rosbag2 writes it.
+_INFINITE = {"sec": 9223372036, "nsec": 854775807}
+
+
+@dataclass(frozen=True)
+class QosSpec:
+    """A QoS profile in plain words (history, depth, reliability, durability)."""
+
+    history: str = "keep_last"  # keep_last | keep_all
+    depth: int = 10
+    reliability: str = "reliable"  # reliable | best_effort
+    durability: str = "volatile"  # volatile | transient_local
+
+    def as_dict(self) -> dict[str, Any]:
+        """The profile as rosbag2 (metadata version 9) describes an offered QoS."""
+        return {
+            "history": self.history,
+            "depth": self.depth,
+            "reliability": self.reliability,
+            "durability": self.durability,
+            "deadline": dict(_INFINITE),
+            "lifespan": dict(_INFINITE),
+            "liveliness": "automatic",
+            "liveliness_lease_duration": dict(_INFINITE),
+            "avoid_ros_namespace_conventions": False,
+        }
+
+
+# The ROS graph of DESIGN.md: topic -> (message type, QoS).
+_LOCKSTEP = QosSpec(depth=10, reliability="reliable")
+# rclcpp::ClockQoS / rclpy's TimeSource subscription: keep last 1, best effort.
+_CLOCK = QosSpec(depth=1, reliability="best_effort")
+_DEFAULT = QosSpec()  # rclpy's default publisher profile with depth 10
+
+TOPICS: dict[str, tuple[str, QosSpec]] = {
+    TOPIC_DEMAND: (TYPE_DEMAND, _LOCKSTEP),
+    TOPIC_TORQUE_SPLIT: (TYPE_TORQUE_SPLIT, _LOCKSTEP),
+    TOPIC_STATE: (TYPE_STATE, _LOCKSTEP),
+    TOPIC_CLOCK: (TYPE_CLOCK, _CLOCK),
+    TOPIC_DIAGNOSTICS: (TYPE_DIAGNOSTICS, _DEFAULT),
+}
+
+
+def ensure_local_dds(domain_id: int = DEFAULT_DOMAIN_ID) -> dict[str, str]:
+    """Keep DDS discovery on this machine unless the user chose otherwise; call before rclpy.init().
+
+    Sets ``ROS_AUTOMATIC_DISCOVERY_RANGE`` (LOCALHOST) and ``ROS_DOMAIN_ID`` only where they are
+    unset or empty. Returns the values now in force.
+    """
+    if not os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE"):
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = DEFAULT_DISCOVERY_RANGE
+    if not os.environ.get("ROS_DOMAIN_ID"):
+        os.environ["ROS_DOMAIN_ID"] = str(int(domain_id))
+    return {
+        "ROS_AUTOMATIC_DISCOVERY_RANGE": os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"],
+        "ROS_DOMAIN_ID": os.environ["ROS_DOMAIN_ID"],
+    }
+
+
+def ros_available() -> bool:
+    """True when rclpy and the hev_ems_msgs interface package can be imported (not imported here)."""
+    try:
+        return (
+            importlib.util.find_spec("rclpy") is not None
+            and importlib.util.find_spec("hev_ems_msgs") is not None
+        )
+    except (ImportError, ValueError):
+        return False
+
+
+def rclpy_available() -> bool:
+    """True when rclpy can be found (hev_ems_msgs may still be missing)."""
+    try:
+        return importlib.util.find_spec("rclpy") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def topic_type(topic: str) -> str:
+    """Message type name (``pkg/msg/Type``) of one of our topics."""
+    return _spec(topic)[0]
+
+
+def qos_dict(topic: str) -> dict[str, Any]:
+    """Plain description of a topic's QoS, as rosbag2 writes it into bag metadata."""
+    return _spec(topic)[1].as_dict()
+
+
+def qos_profile(topic: str):
+    """The rclpy ``QoSProfile`` of one of our topics (imports rclpy)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    spec = _spec(topic)[1]
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_ALL if spec.history == "keep_all" else HistoryPolicy.KEEP_LAST,
+        depth=spec.depth,
+        reliability=(
+            ReliabilityPolicy.BEST_EFFORT
+            if spec.reliability == "best_effort"
+            else ReliabilityPolicy.RELIABLE
+        ),
+        durability=(
+            DurabilityPolicy.TRANSIENT_LOCAL
+            if spec.durability == "transient_local"
+            else DurabilityPolicy.VOLATILE
+        ),
+    )
+
+
+def qos_demand():
+    """QoS of /hev/demand: reliable, keep last 10."""
+    return qos_profile(TOPIC_DEMAND)
+
+
+def qos_torque_split():
+    """QoS of /hev/torque_split: reliable, keep last 10."""
+    return qos_profile(TOPIC_TORQUE_SPLIT)
+
+
+def qos_state():
+    """QoS of /hev/state: reliable, keep last 10."""
+    return qos_profile(TOPIC_STATE)
+
+
+def qos_clock():
+    """QoS of /clock: keep last 1, best effort (ROS's clock QoS)."""
+    return qos_profile(TOPIC_CLOCK)
+
+
+def qos_diagnostics():
+    """QoS of /diagnostics: ROS default (reliable, volatile, keep last 10)."""
+    return qos_profile(TOPIC_DIAGNOSTICS)
+
+
+def message_class(type_name: str):
+    """Import the Python class of ``pkg/msg/Type`` (needs the ROS package installed)."""
+    import importlib
+
+    parts = type_name.split("/")
+    if len(parts) == 2:
+        parts = [parts[0], "msg", parts[1]]
+    if len(parts) != 3:
+        raise ValueError(f"not a ROS message type name: {type_name!r}")
+    module = importlib.import_module(f"{parts[0]}.{parts[1]}")
+    return getattr(module, parts[2])
+
+
+def _spec(topic: str) -> tuple[str, QosSpec]:
+    try:
+        return TOPICS[topic]
+    except KeyError:
+        raise KeyError(f"unknown topic {topic!r}; known: {', '.join(TOPICS)}") from None

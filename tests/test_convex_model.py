@@ -1,0 +1,253 @@
+"""The convex model (PAPER 3.1, Eq. 22-26): constrained quadratic fits, speed interpolation, error report, CLI."""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from hev_ems_ros.cli import main
+from hev_ems_ros.convex_model import fit_convex_model, fit_quadratic_nonneg, fit_report, speed_grid
+from hev_ems_ros.errors import UserError
+from hev_ems_ros.vehicle import load_vehicle
+from hev_ems_ros.vehicle.maps import Curve, Grid
+from hev_ems_ros.vehicle.model import Battery, Body, ElectricMachine, Engine, Transmission, Vehicle
+
+INSIGHT = Path(__file__).parents[1] / ".." / "shared" / "vehicles" / "vehicle_insight.yaml"
+needs_insight = pytest.mark.skipif(not INSIGHT.is_file(), reason="shared Insight data not present")
+
+H_F = 42600.0
+IDLE, W_ENG_MAX = 90.0, 600.0
+K_EM, W_MACH_MAX = 1.5, 900.0  # machine limit at shaft speed 600 rad/s
+
+
+@dataclass(frozen=True)
+class QuadraticFuel:
+    """m_f(w, T) = (c0(w) + c1(w) T + c2(w) T^2) / H_f with coefficients linear in w (exactly quadratic)."""
+
+    def coefs(self, w):
+        return 2000.0 + 10.0 * w, 150.0 + 1.5 * w, 0.5 + 0.004 * w
+
+    def __call__(self, w, t):
+        c0, c1, c2 = self.coefs(np.asarray(w, float))
+        return (c0 + c1 * t + c2 * t * t) / H_F
+
+
+@dataclass(frozen=True)
+class QuadraticLoss:
+    """loss(w_m, T) = 0.05 w_m T + (0.2 + 0.001 w_m) T^2: zero at T = 0 (the plant's P_e(T=0) = 0 rule)."""
+
+    def __call__(self, w, t):
+        w, t = np.asarray(w, float), np.asarray(t, float)
+        return 0.05 * w * t + (0.2 + 0.001 * w) * t * t
+
+
+def make_vehicle(fuel_map, loss_map=None, eta=None) -> Vehicle:
+    body = Body(mass_kg=1200.0, wheel_radius_m=0.3, drag_coefficient=0.3, frontal_area_m2=2.0)
+    trans = Transmission(gear_ratios=(12.0, 7.0, 5.0, 4.0, 3.2), nominal_efficiency=0.95)
+    speeds = np.array([0.0, 300.0, 700.0])
+    engine = Engine(fuel_map=fuel_map, max_torque=Curve(speeds, np.array([80.0, 100.0, 90.0])),
+                    idle_speed_radps=IDLE, max_speed_radps=W_ENG_MAX, fuel_lhv_j_per_g=H_F, fuel_density_g_per_l=745.0)
+    mspeeds = np.array([0.0, 400.0, 900.0])
+    machine = ElectricMachine(speed_ratio_to_engine=K_EM, max_speed_radps=W_MACH_MAX,
+                              max_torque=Curve(mspeeds, np.array([60.0, 60.0, 25.0])),
+                              min_torque=Curve(mspeeds, np.array([-50.0, -50.0, -20.0])),
+                              eta_motoring=eta, eta_generating=eta, loss_map=loss_map)
+    soc = np.array([0.0, 0.5, 1.0])
+    battery = Battery(module_soc=soc, module_ocv_v=np.array([7.0, 7.6, 8.2]), module_r_dis_ohm=np.array([0.03, 0.02, 0.02]),
+                      module_r_chg_ohm=np.array([0.02, 0.016, 0.03]), modules_in_series=30, capacity_ah=6.5,
+                      module_voltage_limits_v=(6.0, 9.0), soe_limits=(0.25, 0.85))
+    return Vehicle("test", "", body, trans, engine, machine, battery, 250.0, "test")
+
+
+def exact_vehicle() -> Vehicle:
+    return make_vehicle(QuadraticFuel(), loss_map=QuadraticLoss())
+
+
+def concave_vehicle() -> Vehicle:
+    """Fuel concave in torque (a saturating map), on a fine Grid so bilinear follows the curve."""
+    w = np.linspace(0.0, 700.0, 8)
+    t = np.linspace(0.0, 110.0, 45)
+    ww, tt = np.meshgrid(w, t, indexing="ij")
+    p = 3000.0 + 5.0 * ww + (200.0 + 1.2 * ww) * 120.0 * (1.0 - np.exp(-tt / 120.0)) * 1.6
+    grid = Grid(w, t, p / H_F, y_rule="linear", floor=0.0)
+    # machine loss concave in |T| too (sqrt-like), so b2 would go negative unconstrained
+    wm = np.linspace(0.0, 900.0, 6)
+    tm = np.linspace(-60.0, 60.0, 41)
+    wmm, tmm = np.meshgrid(wm, tm, indexing="ij")
+    loss = (50.0 + 0.5 * wmm) * np.sqrt(np.abs(tmm)) * 4.0
+    return make_vehicle(grid, loss_map=Grid(wm, tm, loss))
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def test_constrained_fit_matches_bounded_least_squares():
+    rng = np.random.default_rng(3)
+    x = np.sort(rng.uniform(-40.0, 60.0, size=(20, 30)), axis=1)
+    curv = rng.choice([-1.0, 1.0], size=(20, 1)) * rng.uniform(0.1, 2.0, size=(20, 1))
+    y = 500.0 + 80.0 * x + curv * x**2 + rng.normal(0.0, 50.0, size=x.shape)
+    c = fit_quadratic_nonneg(x, y)
+    assert np.all(c[:, 2] >= 0.0)
+    assert np.any(c[:, 2] == 0.0) and np.any(c[:, 2] > 0.0)  # both branches exercised
+    for i in range(x.shape[0]):
+        A = np.stack([np.ones(x.shape[1]), x[i], x[i] ** 2], axis=1)
+        ref = lsq_linear(A, y[i], bounds=([-np.inf, -np.inf, 0.0], [np.inf, np.inf, np.inf]), tol=1e-12).x
+        cost = np.sum((A @ c[i] - y[i]) ** 2)
+        cost_ref = np.sum((A @ ref - y[i]) ** 2)
+        assert cost <= cost_ref * (1.0 + 1e-9) + 1e-9
+
+
+def test_concave_map_gives_nonnegative_curvature():
+    v = concave_vehicle()
+    m = fit_convex_model(v, n_speeds=40, n_torques=50)
+    # the unconstrained fit of the same samples is concave: the constraint matters here
+    w = m.speeds_radps[m.speeds_radps >= IDLE][3]
+    t = np.linspace(0.0, float(v.engine.max_torque_nm(w)), 50)
+    assert np.polyfit(t, H_F * v.engine.fuel_rate_gps(w, t), 2)[0] < 0.0
+    wm = K_EM * w
+    te = np.linspace(float(v.machine.min_torque_nm(wm)), float(v.machine.max_torque_nm(wm)), 50)
+    assert np.polyfit(te, v.machine.electric_power_w(wm, te), 2)[0] < 0.0
+    assert np.all(m.a2 >= 0.0) and np.all(m.b2 >= 0.0)
+    assert np.all(m.a2[m.speeds_radps >= IDLE] == 0.0)  # the optimum sits on the bound
+    # and it is the optimal line: compare with bounded least squares at that speed
+    i = int(np.argmin(np.abs(m.speeds_radps - w)))
+    A = np.stack([np.ones_like(t), t, t**2], axis=1)
+    ref = lsq_linear(A, H_F * v.engine.fuel_rate_gps(w, t), bounds=([-np.inf] * 2 + [0.0], [np.inf] * 3), tol=1e-12).x
+    np.testing.assert_allclose([m.a0[i], m.a1[i], m.a2[i]], ref, rtol=1e-6, atol=1e-6)
+
+
+def test_exact_quadratic_map_is_reproduced():
+    v = exact_vehicle()
+    m = fit_convex_model(v, n_speeds=60, n_torques=40)
+    fuel = QuadraticFuel()
+    on = (m.speeds_radps >= IDLE) & (m.speeds_radps <= W_ENG_MAX)
+    c0, c1, c2 = fuel.coefs(m.speeds_radps[on])
+    np.testing.assert_allclose(m.a0[on], c0, rtol=1e-9)
+    np.testing.assert_allclose(m.a1[on], c1, rtol=1e-9)
+    np.testing.assert_allclose(m.a2[on], c2, rtol=1e-9)
+    wm = np.minimum(K_EM * m.speeds_radps, W_MACH_MAX)
+    np.testing.assert_allclose(m.b1, wm + 0.05 * wm, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(m.b2, 0.2 + 0.001 * wm, rtol=1e-9)
+    np.testing.assert_allclose(m.b0, 0.0, atol=1e-7)
+    # coefficients linear in speed: the interpolated model is exact between nodes too
+    rep = fit_report(m, v)
+    assert rep.fuel_max_rel_err_overall < 1e-9 and rep.elec_max_rel_err_overall < 1e-9
+    assert rep.fuel_rms_w_overall < 1e-6 and rep.elec_rms_w_overall < 1e-6
+
+
+def test_speed_grid_and_held_coefficients():
+    v = exact_vehicle()
+    m = fit_convex_model(v, n_speeds=30)
+    w = m.speeds_radps
+    assert w[0] == 0.0 and w[-1] == pytest.approx(W_ENG_MAX)  # max(600, 900 / 1.5)
+    for special in (IDLE, W_ENG_MAX, W_MACH_MAX / K_EM):
+        assert np.min(np.abs(w - special)) < 1e-9
+    assert np.all(np.diff(w) > 0.0)
+    # below idle: the idle speed's fuel fit (engine at idle, slipping clutch)
+    a0, a1, a2, *_ = m.coefficients(np.array([0.0, 30.0, IDLE]))
+    np.testing.assert_allclose(a0, a0[-1]), np.testing.assert_allclose(a2, a2[-1])
+    # above the last node: held
+    a = m.coefficients(1e4)
+    np.testing.assert_allclose(a, [getattr(m, n)[-1] for n in ("a0", "a1", "a2", "b0", "b1", "b2")])
+    assert speed_grid(v, 30).size == w.size
+
+
+@needs_insight
+def test_coefficients_interpolate_linearly_in_speed():
+    m = fit_convex_model(load_vehicle(INSIGHT))
+    i = 40
+    w0, w1 = m.speeds_radps[i], m.speeds_radps[i + 1]
+    for frac in (0.0, 0.25, 0.5, 0.9):
+        got = m.coefficients(w0 + frac * (w1 - w0))
+        for name, value in zip(("a0", "a1", "a2", "b0", "b1", "b2"), got):
+            arr = getattr(m, name)
+            assert value == pytest.approx(arr[i] + frac * (arr[i + 1] - arr[i]), rel=1e-12, abs=1e-12)
+    # vectorised: shape preserved, and the fitted powers use the same coefficients
+    ws = np.array([[100.0, 200.0], [300.0, 400.0]])
+    a0, a1, a2, b0, b1, b2 = m.coefficients(ws)
+    assert a0.shape == ws.shape
+    np.testing.assert_allclose(m.fuel_power_w(ws, 30.0), a0 + 30.0 * a1 + 900.0 * a2)
+    np.testing.assert_allclose(m.electric_power_w(ws, -10.0), b0 - 10.0 * b1 + 100.0 * b2)
+    np.testing.assert_allclose(m.fuel_rate_gps(ws, 30.0), m.fuel_power_w(ws, 30.0) / 42600.0)
+
+
+@needs_insight
+def test_insight_fit_errors_and_speed():
+    v = load_vehicle(INSIGHT)
+    fit_convex_model(v)  # warm-up
+    t0 = time.perf_counter()
+    m = fit_convex_model(v)
+    elapsed = time.perf_counter() - t0
+    assert elapsed < 0.2
+    assert np.all(m.a2 >= 0.0) and np.all(m.b2 >= 0.0)
+    r = fit_report(m, v)
+    # measured: fuel 6.9 % / 1423 W RMS, electric 7.3 % / 99 W RMS
+    assert 0.01 < r.fuel_max_rel_err_overall < 0.10
+    assert 0.01 < r.elec_max_rel_err_overall < 0.10
+    assert r.fuel_rms_w_overall < 2000.0 and r.elec_rms_w_overall < 200.0
+    assert r.fuel_max_rel_err_nodes <= r.fuel_max_rel_err_overall
+    # fuel errors exist only where the engine can couple
+    fuel_rows = np.isfinite(r.fuel_max_rel_err)
+    assert np.all(r.speeds_radps[fuel_rows] >= v.engine.idle_speed_radps - 1e-9)
+    assert np.all(r.speeds_radps[fuel_rows] <= v.engine.max_speed_radps + 1e-9)
+    # the fit's power at a few map points stays close to the map (absolute check, not just our report)
+    w, t = 300.0, 40.0
+    true = 42600.0 * float(v.engine.fuel_rate_gps(w, t))
+    assert abs(float(m.fuel_power_w(w, t)) - true) / true < 0.10
+    # frozen battery at soe_ref
+    m3 = fit_convex_model(v, soe_ref=0.3)
+    b = v.battery
+    assert m3.ocv_v == pytest.approx(float(b.ocv_v(0.3)))
+    assert m3.r_ohm == pytest.approx(0.5 * float(b.r_dis_ohm(0.3) + b.r_chg_ohm(0.3)))
+    assert m3.energy_j == pytest.approx(b.energy_j)
+    i_min, i_max = b.current_limits_a(0.3)
+    assert (m3.i_min_a, m3.i_max_a) == (pytest.approx(float(i_min)), pytest.approx(float(i_max)))
+    assert m3.i_min_a < 0.0 < m3.i_max_a
+
+
+def test_default_vehicle_fit_errors():
+    try:
+        v = load_vehicle()
+    except UserError:
+        pytest.skip("no built-in default vehicle yet")
+    m = fit_convex_model(v)
+    r = fit_report(m, v)
+    assert np.all(m.a2 >= 0.0) and np.all(m.b2 >= 0.0)
+    assert r.fuel_max_rel_err_overall < 0.10 and r.elec_max_rel_err_overall < 0.10
+
+
+def test_bad_parameters_raise_user_error():
+    v = exact_vehicle()
+    with pytest.raises(UserError):
+        fit_convex_model(v, soe_ref=1.5)
+    with pytest.raises(UserError):
+        fit_convex_model(v, n_torques=2)
+
+
+@needs_insight
+def test_cli_table_json_plot(capsys, tmp_path):
+    assert main(["fit", "--vehicle", str(INSIGHT)]) == 0
+    out = capsys.readouterr().out
+    assert "a2 W/Nm2" in out and "max rel err" in out
+    assert len([line for line in out.splitlines() if line.strip()[:1].isdigit()]) == 10
+    png = tmp_path / "fit.png"
+    assert main(["fit", "--vehicle", str(INSIGHT), "--json", "--plot", str(png), "--soe-ref", "0.4"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["model"]["soe_ref"] == 0.4
+    assert len(data["model"]["a2"]) == len(data["model"]["speeds_radps"])
+    assert min(data["model"]["a2"]) >= 0.0
+    assert data["report"]["fuel_max_rel_err_overall"] < 0.10
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20000
+
+
+def test_cli_errors_exit_2(capsys, tmp_path):
+    assert main(["fit", "--vehicle", str(tmp_path / "missing.yaml")]) == 2
+    assert main(["fit", "--vehicle", "no_such_vehicle"]) == 2
+    assert main(["fit", "--soe-ref", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "soe-ref" in err
