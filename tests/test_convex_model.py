@@ -75,11 +75,11 @@ def concave_vehicle() -> Vehicle:
     ww, tt = np.meshgrid(w, t, indexing="ij")
     p = 3000.0 + 5.0 * ww + (200.0 + 1.2 * ww) * 120.0 * (1.0 - np.exp(-tt / 120.0)) * 1.6
     grid = Grid(w, t, p / H_F, y_rule="linear", floor=0.0)
-    # machine loss concave in |T| too (sqrt-like), so b2 would go negative unconstrained
+    # machine loss concave in T too (an inverted parabola), so b2 would go negative unconstrained
     wm = np.linspace(0.0, 900.0, 6)
     tm = np.linspace(-60.0, 60.0, 41)
     wmm, tmm = np.meshgrid(wm, tm, indexing="ij")
-    loss = (50.0 + 0.5 * wmm) * np.sqrt(np.abs(tmm)) * 4.0
+    loss = (50.0 + 0.5 * wmm) * 8.0 * (1.0 - (tmm / 70.0) ** 2)
     return make_vehicle(grid, loss_map=Grid(wm, tm, loss))
 
 
@@ -114,6 +114,7 @@ def test_concave_map_gives_nonnegative_curvature():
     assert np.polyfit(te, v.machine.electric_power_w(wm, te), 2)[0] < 0.0
     assert np.all(m.a2 >= 0.0) and np.all(m.b2 >= 0.0)
     assert np.all(m.a2[m.speeds_radps >= IDLE] == 0.0)  # the optimum sits on the bound
+    assert np.all(m.b2[m.speeds_radps > 0.0] == 0.0)
     # and it is the optimal line: compare with bounded least squares at that speed
     i = int(np.argmin(np.abs(m.speeds_radps - w)))
     A = np.stack([np.ones_like(t), t, t**2], axis=1)
