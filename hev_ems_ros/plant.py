@@ -179,11 +179,12 @@ class _ScalarPack:
         return i, nxt
 
 
-def _solve_torque(pe, w_e: float, p_target: float, t_lo: float, t_hi: float) -> float:
+def _solve_torque(pe, w_e: float, p_target: float, t_lo: float, t_hi: float, keep_below: bool = True) -> float:
     """Machine torque in [t_lo, t_hi] with electric power ``p_target`` (P_e is increasing in T).
 
     Returns the end of the interval when the target is outside what the interval reaches, else the
-    bisection point on the side that keeps P_e <= target when that is the binding side.
+    bisection end on the feasible side: P_e <= target with ``keep_below`` (discharge limit), else
+    P_e >= target (charge limit).
     """
     if pe(w_e, t_lo) >= p_target:
         return t_lo
@@ -197,7 +198,7 @@ def _solve_torque(pe, w_e: float, p_target: float, t_lo: float, t_hi: float) -> 
             t_lo = mid
         if t_hi - t_lo < 1e-9:
             break
-    return t_lo
+    return t_lo if keep_below else t_hi
 
 
 # ---------------------------------------------------------------------------------------------
@@ -274,10 +275,13 @@ class Plant:
                 discharging = pb > p_hi
                 target = p_hi if discharging else p_lo
                 flags[k] |= SOE_LIMIT if (soe_hi_binds if discharging else soe_lo_binds) else BATTERY_LIMIT
-                if discharging:
+                if w_e[k] <= 0.0:
+                    pass  # P_e = 0 whatever the torque: keep the command (only the accessories can give)
+                elif discharging:
                     te[k] = _solve_torque(pe_scalar, float(w_e[k]), target - p_aux, float(te_min[k]), float(te[k]))
                 else:
-                    te[k] = _solve_torque(pe_scalar, float(w_e[k]), target - p_aux, float(te[k]), float(te_max[k]))
+                    te[k] = _solve_torque(pe_scalar, float(w_e[k]), target - p_aux, float(te[k]), float(te_max[k]),
+                                          keep_below=False)
                 p_e[k] = pe_scalar(float(w_e[k]), float(te[k]))
                 pb = p_e[k] + p_aux
                 if pb > p_hi + 1e-9 or pb < p_lo - 1e-9:

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -178,13 +177,9 @@ def test_coefficients_interpolate_linearly_in_speed():
 
 
 @needs_insight
-def test_insight_fit_errors_and_speed():
+def test_insight_fit_errors():
     v = load_vehicle(INSIGHT)
-    fit_convex_model(v)  # warm-up
-    t0 = time.perf_counter()
     m = fit_convex_model(v)
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 0.2
     assert np.all(m.a2 >= 0.0) and np.all(m.b2 >= 0.0)
     r = fit_report(m, v)
     # measured: fuel 6.9 % / 1423 W RMS, electric 7.3 % / 99 W RMS

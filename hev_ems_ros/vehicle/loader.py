@@ -271,6 +271,7 @@ def _machine(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Elect
 
 def _battery(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Battery:
     cols = ("soc", "ocv_v", "r_dis_ohm", "r_chg_ohm")
+    built: dict = {}
     if sec.has("model"):
         from . import parametric
 
@@ -288,19 +289,23 @@ def _battery(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Batte
     for c in cols[1:]:
         if np.any(t[c] <= 0):
             raise InputFileError(src, "must be > 0", field=c)
-    lo_v, hi_v = sec.numbers("module_voltage_limits_v", 2)
-    lo_s, hi_s = sec.numbers("soe_limits", 2)
+    # A parametric battery supplies defaults for these; a table-based one must give them.
+    defaults = _Section({k: built[k] for k in ("module_voltage_limits_v", "soe_limits", "modules_in_series",
+                                               "capacity_ah") if k in built}, "battery", yaml_path)
+    pick = lambda key: sec if sec.has(key) or not defaults.has(key) else defaults  # noqa: E731
+    lo_v, hi_v = pick("module_voltage_limits_v").numbers("module_voltage_limits_v", 2)
+    lo_s, hi_s = pick("soe_limits").numbers("soe_limits", 2)
     if not 0 < lo_v < hi_v:
         raise InputFileError(yaml_path, "need 0 < min < max", field="battery.module_voltage_limits_v")
     if not 0 <= lo_s < hi_s <= 1:
         raise InputFileError(yaml_path, "need 0 <= min < max <= 1", field="battery.soe_limits")
-    n = sec.number("modules_in_series", positive=True)
+    n = pick("modules_in_series").number("modules_in_series", positive=True)
     if n != int(n):
         raise InputFileError(yaml_path, "must be a whole number", field="battery.modules_in_series")
     return Battery(
         module_soc=soc.copy(), module_ocv_v=t["ocv_v"].copy(), module_r_dis_ohm=t["r_dis_ohm"].copy(),
         module_r_chg_ohm=t["r_chg_ohm"].copy(), modules_in_series=int(n),
-        capacity_ah=sec.number("capacity_ah", positive=True),
+        capacity_ah=pick("capacity_ah").number("capacity_ah", positive=True),
         module_voltage_limits_v=(lo_v, hi_v), soe_limits=(lo_s, hi_s),
     )
 

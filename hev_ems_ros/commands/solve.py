@@ -1,0 +1,98 @@
+"""``hev-ems solve``: the offline optimum of one cycle (PMP, convex program, DP), scored on the plant."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..errors import UserError
+from ..offline import METHODS, export, solve_offline
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "solve", help="offline optimum of a cycle: pmp, cvx, dp or all",
+        description="Solve the energy management of one cycle offline and score each method on the original "
+        "plant: fuel (g, L/100 km, charge-corrected), SoE, CPU time. With on/off, cvx uses PMP's on/off "
+        "sequence (the paper's PMP/CVX).")
+    p.add_argument("--cycle", default="nedc", help="bundled cycle name or CSV file (default: nedc)")
+    p.add_argument("--vehicle", default=None, help="built-in vehicle name or YAML file (default: built-in)")
+    p.add_argument("--method", default="all", help="pmp, cvx, dp, all, or a comma list (default: all)")
+    p.add_argument("--no-engine-onoff", action="store_true", help="engine always on (the paper's case 1)")
+    p.add_argument("--soe0", type=float, default=0.5, help="initial SoE, also the final target (default 0.5)")
+    p.add_argument("--dp-soe-points", type=int, default=None, help="DP SoE grid size (default: the DP's own)")
+    p.add_argument("--grid", default=None, metavar="N,N,...",
+                   help="DP grid-convergence study over these SoE grid sizes, e.g. 500,1000,2000,4000")
+    p.add_argument("--json", action="store_true", help="print JSON (the contract of DESIGN.md)")
+    p.add_argument("--export", type=Path, default=None, metavar="DIR", help="write one trajectory CSV per method")
+    p.set_defaults(func=run)
+
+
+def parse_methods(text: str) -> tuple[str, ...]:
+    if text == "all":
+        return METHODS
+    methods = tuple(m.strip() for m in text.split(",") if m.strip())
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods:
+        raise UserError(f"--method: unknown {', '.join(bad) or 'empty'}; choose from {', '.join(METHODS)} or all")
+    return methods
+
+
+def parse_grid(text: str) -> list[int]:
+    try:
+        grid = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise UserError(f"--grid: expected whole numbers separated by commas, got {text!r}") from None
+    if not grid or any(g < 3 for g in grid):
+        raise UserError("--grid: each SoE grid size must be >= 3")
+    return grid
+
+
+def print_table(result: dict, out=sys.stdout) -> None:
+    print(f"cycle {result['cycle']}, vehicle {result['vehicle']}, {result['distance_km']:.3f} km, engine "
+          f"{'on/off' if result['engine_onoff'] else 'always on'}, SoE0 {result['soe_initial']:.3f}, "
+          f"s_ref {result['s_ref']:.4f}", file=out)
+    print(f"{'method':8s} {'fuel g':>9s} {'L/100km':>8s} {'corr.':>8s} {'gap DP %':>8s} {'SoE end':>8s} "
+          f"{'SoE min':>8s} {'SoE max':>8s} {'on %':>6s} {'CPU s':>8s} {'feasible':>8s}", file=out)
+    for name, r in result["results"].items():
+        gap = r.get("gap_to_dp_pct")
+        gap_s = f"{gap:8.3f}" if gap is not None else f"{'-':>8s}"
+        print(f"{name:8s} {r['fuel_g']:9.2f} {r['fuel_l_per_100km']:8.3f} {r['fuel_corrected_l_per_100km']:8.3f} "
+              f"{gap_s} {r['soe_final']:8.4f} {r['soe_min']:8.4f} {r['soe_max']:8.4f} "
+              f"{100 * r['engine_on_fraction']:6.1f} {r['cpu_s']:8.4f} {str(r['feasible']):>8s}", file=out)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..cycles import compute_demand, load_cycle
+    from ..vehicle import load_vehicle
+
+    methods = parse_methods(args.method)
+    vehicle = load_vehicle(args.vehicle)
+    cycle = load_cycle(args.cycle)
+    demand = compute_demand(cycle, vehicle)
+    if args.grid:
+        from ..strategies.dp import grid_study
+
+        rows = grid_study(vehicle, demand, grids=tuple(parse_grid(args.grid)), soe0=args.soe0,
+                          engine_onoff=not args.no_engine_onoff)
+        if args.json:
+            print(json.dumps({"cycle": cycle.name, "vehicle": vehicle.name, "grid_study": rows}, indent=2))
+        else:
+            print(f"DP grid study, cycle {cycle.name}, vehicle {vehicle.name}")
+            for row in rows:
+                print("  " + ", ".join(f"{k} {v:.6g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
+        return 0
+    dp_options = {"n_soe": args.dp_soe_points} if args.dp_soe_points else None
+    result = solve_offline(vehicle, demand, methods, engine_onoff=not args.no_engine_onoff, soe0=args.soe0,
+                           dp_options=dp_options, progress=None if not args.json else False)
+    data = result.to_dict()
+    if args.export:
+        data["exported"] = [str(p) for p in export(result, args.export)]
+    if args.json:
+        print(json.dumps(data, indent=2, default=float))
+    else:
+        print_table(data)
+        for p in data.get("exported", []):
+            print(f"wrote {p}")
+    return 0

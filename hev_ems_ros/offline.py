@@ -1,0 +1,163 @@
+"""Run the offline strategies on one cycle and score them all on the original plant, the same way.
+
+This is the one place that decides how results are compared (used by ``hev-ems solve``,
+``hev-ems reproduce`` and ``hev-ems check``):
+- PMP with engine on/off always runs first: its equivalence factor is ``s_ref``, the charge
+  correction of every method on this cycle (PLANT.md, Scoring; ``evaluate.py``).
+- ``cvx`` with on/off is the paper's PMP/CVX: the on/off sequence of that PMP solution fixed, the
+  rest solved by the convex program. Without on/off (``engine_onoff=False``) the engine is on at
+  every step for every method (the paper's case 1).
+- Every control sequence is applied to the ORIGINAL plant; the figures are the plant's.
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .convex_model import ConvexModel, fit_convex_model
+from .errors import UserError
+from .evaluate import Score, evaluate
+from .plant import PlantResult
+from .strategies.base import StrategyResult
+from .vehicle.model import Vehicle
+
+METHODS = ("pmp", "cvx", "dp")
+TRAJECTORY_COLUMNS = ("step", "time_s", "vehicle_speed_mps", "gear", "shaft_speed_radps", "shaft_torque_nm",
+                      "engine_on", "engine_torque_nm", "motor_torque_nm", "brake_torque_nm", "fuel_rate_gps",
+                      "battery_current_a", "soe")
+
+
+@dataclass
+class MethodRun:
+    strategy: StrategyResult
+    score: Score
+    plant: PlantResult
+
+    def summary(self) -> dict[str, Any]:
+        """The per-method JSON object of DESIGN.md (solve / check ``results``)."""
+        s = self.score
+        out = {
+            "fuel_g": s.fuel_g, "fuel_l_per_100km": s.fuel_l_per_100km,
+            "fuel_corrected_g": s.fuel_corrected_g, "fuel_corrected_l_per_100km": s.fuel_corrected_l_per_100km,
+            "soe_final": s.soe_final, "soe_min": s.soe_min, "soe_max": s.soe_max, "cpu_s": self.strategy.cpu_s,
+            "engine_on_fraction": s.engine_on_fraction, "feasible": s.feasible, "unmet_steps": s.unmet_steps,
+            "saturated_time_s": s.saturated_time_s,
+        }
+        if "equivalence_factor" in self.strategy.info:
+            out["equivalence_factor"] = self.strategy.info["equivalence_factor"]
+        out["info"] = self.strategy.info
+        return out
+
+
+@dataclass
+class OfflineRun:
+    cycle: str
+    vehicle: Vehicle
+    demand: Any
+    engine_onoff: bool
+    soe0: float
+    s_ref: float
+    model: ConvexModel
+    runs: dict[str, MethodRun] = field(default_factory=dict)
+
+    def gap_to_dp_pct(self, method: str) -> float | None:
+        if "dp" not in self.runs or method not in self.runs:
+            return None
+        dp = self.runs["dp"].score.fuel_corrected_g
+        return 100.0 * (self.runs[method].score.fuel_corrected_g - dp) / dp
+
+    def to_dict(self) -> dict[str, Any]:
+        results = {}
+        for name, run in self.runs.items():
+            results[name] = run.summary()
+            gap = self.gap_to_dp_pct(name)
+            if gap is not None and name != "dp":
+                results[name]["gap_to_dp_pct"] = gap
+        return {
+            "cycle": self.cycle, "vehicle": self.vehicle.name, "vehicle_source": self.vehicle.source,
+            "engine_onoff": self.engine_onoff, "distance_km": self.demand.distance_m / 1000.0,
+            "soe_initial": self.soe0, "s_ref": self.s_ref,
+            "charge_correction": "fuel_g + s_ref (SoE_0 - SoE_N) E_max / H_f, s_ref = PMP on/off factor",
+            "results": results,
+        }
+
+
+def reference_factor(pmp: StrategyResult) -> float:
+    """A single s from a PMP result (its s*, or the time-weighted s1/s2 pair around a jump)."""
+    s = pmp.info.get("s_ref", pmp.info.get("equivalence_factor"))
+    if isinstance(s, (list, tuple)):
+        return float(np.mean(s))
+    if isinstance(s, dict):
+        return float(s.get("s_ref", np.mean([v for v in s.values() if isinstance(v, (int, float))])))
+    return float(s)
+
+
+def solve_offline(vehicle: Vehicle, demand, methods: tuple[str, ...] = METHODS, engine_onoff: bool = True,
+                  soe0: float = 0.5, dp_options: dict | None = None, model: ConvexModel | None = None,
+                  progress: bool | None = None) -> OfflineRun:
+    """Run ``methods`` (subset of pmp, cvx, dp) and score each on the plant with the shared correction."""
+    from .strategies.pmp import solve_pmp
+
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise UserError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)} or all")
+    model = model or fit_convex_model(vehicle)
+    pmp_ref = solve_pmp(vehicle, demand, soe0=soe0, engine_onoff=True, model=model)
+    s_ref = reference_factor(pmp_ref)
+    out = OfflineRun(getattr(demand, "name", "cycle"), vehicle, demand, engine_onoff, soe0, s_ref, model)
+
+    def score(strategy: StrategyResult) -> MethodRun:
+        sc, res = evaluate(vehicle, demand, strategy.controls, soe0, s_ref, strategy.cpu_s)
+        return MethodRun(strategy, sc, res)
+
+    pmp = pmp_ref if engine_onoff else solve_pmp(vehicle, demand, soe0=soe0, engine_onoff=False, model=model)
+    if "pmp" in methods:
+        out.runs["pmp"] = score(pmp)
+    if "cvx" in methods:
+        from .strategies.convex import solve_convex
+
+        on = pmp.controls.engine_on if engine_onoff else None
+        out.runs["cvx"] = score(solve_convex(vehicle, demand, soe0=soe0, engine_on=on, model=model))
+    if "dp" in methods:
+        from .strategies.dp import solve_dp
+
+        out.runs["dp"] = score(solve_dp(vehicle, demand, soe0=soe0, engine_onoff=engine_onoff,
+                                        progress=progress, **(dp_options or {})))
+    return out
+
+
+def trajectory_rows(demand, controls_engine_on: np.ndarray, plant: PlantResult):
+    """Rows of the trajectory CSV (DESIGN.md): applied torques and the plant's results per step."""
+    n = len(plant)
+    for k in range(n):
+        yield (k, f"{demand.time_s[k]:.6g}", f"{demand.speed_mps[k]:.6g}", int(demand.gear[k]),
+               f"{demand.shaft_speed_radps[k]:.6g}", f"{demand.shaft_torque_nm[k]:.6g}", int(bool(controls_engine_on[k])),
+               f"{plant.engine_torque_nm[k]:.6g}", f"{plant.motor_torque_nm[k]:.6g}", f"{plant.brake_torque_nm[k]:.6g}",
+               f"{plant.fuel_rate_gps[k]:.6g}", f"{plant.battery_current_a[k]:.6g}", f"{plant.soe[k]:.8g}")
+
+
+def write_trajectory_csv(path: Path, demand, engine_on: np.ndarray, plant: PlantResult) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".part")
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(TRAJECTORY_COLUMNS)
+        w.writerows(trajectory_rows(demand, engine_on, plant))
+    tmp.replace(path)
+
+
+def export(run: OfflineRun, directory: Path) -> list[Path]:
+    """One trajectory CSV per method: ``<cycle>_<method>.csv``."""
+    paths = []
+    try:
+        for name, m in run.runs.items():
+            p = Path(directory) / f"{run.cycle}_{name}.csv"
+            write_trajectory_csv(p, run.demand, m.plant.engine_on, m.plant)
+            paths.append(p)
+    except OSError as exc:
+        raise UserError(f"cannot write to {directory}: {exc.strerror or exc}") from None
+    return paths
