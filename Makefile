@@ -8,7 +8,9 @@ STAMP := $(VENV)/.hev-ems-installed
 
 .PHONY: setup run test bench clean
 
-setup: $(STAMP)
+setup: $(STAMP) ros
+
+include mk/ros.mk
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -18,10 +20,10 @@ $(STAMP): pyproject.toml | $(PY)
 	$(PIP) install -q -e '.[dev]'
 	touch $@
 
-run: $(STAMP)
+run: $(STAMP) $(ROS_STAMP)
 	$(VENV)/bin/hev-ems solve --cycle nedc --method all
 
-test: $(STAMP)
+test: $(STAMP) $(ROS_STAMP)
 	$(PY) -m pytest -q
 
 clean:

@@ -36,19 +36,21 @@ from .errors import UserError
 from .vehicle.maps import interp_scalar
 from .vehicle.model import Battery, Vehicle
 
-# Saturation flags (bit mask, uint8 in hev_ems_msgs/PowertrainState.flags).
+# Flags (bit mask). Bits 0-7 are hev_ems_msgs/PowertrainState.FLAG_* (uint8, same values, pinned by a
+# test); UNMET_DEMAND travels in the message as ``demand_met`` instead.
 ENGINE_TORQUE = 1  # engine torque command outside [0, T_max] (or engine not able to drive the shaft)
 MOTOR_TORQUE = 2  # machine torque command outside its limits (or machine overspeed)
 BATTERY_LIMIT = 4  # battery current / terminal-voltage limit moved the machine torque
-SOE_LIMIT = 8  # SoE window moved the machine torque
-UNMET_DEMAND = 16  # the shaft got less torque than demanded
-BRAKE_ADDED = 32  # more torque than demanded: the excess went to the friction brake
-GEAR_ERROR = 64  # engine on above its max speed: declutched at idle
+BRAKE_ADDED = 8  # more torque than demanded: the excess went to the friction brake (msg: OVER_TORQUE)
+GEAR_ERROR = 16  # engine on above its max speed: declutched at idle
+SOE_LIMIT = 32  # SoE window moved the machine torque
+FALLBACK = 64  # set by the simulator: the EMS did not answer in time, its fallback split was applied
 AUX_SHED = 128  # battery could not supply the accessory load (its limits hold regardless)
+UNMET_DEMAND = 256  # the shaft got less torque than demanded
 
 FLAG_NAMES = {ENGINE_TORQUE: "engine_torque", MOTOR_TORQUE: "motor_torque", BATTERY_LIMIT: "battery_limit",
-              SOE_LIMIT: "soe_limit", UNMET_DEMAND: "unmet_demand", BRAKE_ADDED: "brake_added",
-              GEAR_ERROR: "gear_error", AUX_SHED: "aux_shed"}
+              BRAKE_ADDED: "brake_added", GEAR_ERROR: "gear_error", SOE_LIMIT: "soe_limit", FALLBACK: "fallback",
+              AUX_SHED: "aux_shed", UNMET_DEMAND: "unmet_demand"}
 SATURATION_FLAGS = ENGINE_TORQUE | MOTOR_TORQUE | BATTERY_LIMIT | SOE_LIMIT | UNMET_DEMAND | GEAR_ERROR | AUX_SHED
 
 
@@ -101,7 +103,7 @@ class PlantResult:
     soe: np.ndarray  # at the end of each step
     unmet_torque_nm: np.ndarray  # r > 0 part of the residual
     demand_met: np.ndarray
-    flags: np.ndarray  # uint8 bit mask
+    flags: np.ndarray  # uint16 bit mask (the constants above)
 
     def __len__(self) -> int:
         return self.soe.size
@@ -306,7 +308,7 @@ class Plant:
             engine_on=on, engine_coupled=drives, engine_speed_radps=w_eng, engine_torque_nm=ti,
             motor_torque_nm=te, brake_torque_nm=tb, fuel_rate_gps=fuel, motor_power_w=p_e,
             battery_power_w=p_batt, battery_current_a=current, soe_start=soe_start, soe=soe_end,
-            unmet_torque_nm=unmet, demand_met=unmet == 0.0, flags=flags.astype(np.uint8),
+            unmet_torque_nm=unmet, demand_met=unmet == 0.0, flags=flags.astype(np.uint16),
         )
 
     def step(self, demand, k: int, soe: float, engine_on: bool, engine_torque_nm: float,

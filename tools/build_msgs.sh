@@ -9,14 +9,14 @@
 # VENV/share/hev_ems_msgs/msg/ and the ament index marker into VENV/share/ament_index/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+[ -d "${1:-.venv}" ] || { echo "build_msgs.sh: no venv at ${1:-.venv} (run make setup first)" >&2; exit 2; }
 VENV=$(cd "${1:-.venv}" && pwd)
 BUILD=${BUILD_DIR:-build/msgs}
 JOBS=${JOBS:-$(nproc 2>/dev/null || echo 2)}
 PY="$VENV/bin/python"
 mkdir -p "$BUILD"
 [ -x "$PY" ] || { echo "build_msgs.sh: no Python at $PY" >&2; exit 2; }
-# The wheels' exported CMake targets need this Python's own include directory (see the cmake file).
-# The ROS wheels' libraries live inside site-packages; a stale cache from another venv would mislead.
+# A build folder configured for another venv would install there: start it afresh.
 if [ -f "$BUILD/CMakeCache.txt" ] && ! grep -q "CMAKE_INSTALL_PREFIX:PATH=$VENV\$" "$BUILD/CMakeCache.txt"; then
   rm -rf "$BUILD"
 fi

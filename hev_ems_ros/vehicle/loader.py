@@ -145,16 +145,24 @@ def _grid(t: Tables, xkey: str, ykey: str, zkey: str, path: Path | str) -> tuple
     n = t[xkey].size
     if x_axis.size < 2 or y_axis.size < 2:
         raise InputFileError(path, f"a map needs at least 2 values of {xkey} and of {ykey}")
-    if n != x_axis.size * y_axis.size:
-        raise InputFileError(
-            path, f"not a full grid: {n} rows for {x_axis.size} {xkey} x {y_axis.size} {ykey} values "
-            "(duplicated or missing points)")
     i = np.searchsorted(x_axis, t[xkey])
     j = np.searchsorted(y_axis, t[ykey])
-    z = np.full((x_axis.size, y_axis.size), np.nan)
+    # Name the first duplicated point and the first missing one (by value: sub-tables have no file rows).
+    cell = i * y_axis.size + j
+    counts = np.bincount(cell, minlength=x_axis.size * y_axis.size)
+    if np.any(counts != 1):
+        problems = []
+        if np.any(counts > 1):
+            c = int(np.argmax(counts > 1))
+            problems.append(f"duplicated point {xkey}={x_axis[c // y_axis.size]:g}, {ykey}={y_axis[c % y_axis.size]:g}")
+        if np.any(counts == 0):
+            c = int(np.argmax(counts == 0))
+            problems.append(f"missing point {xkey}={x_axis[c // y_axis.size]:g}, {ykey}={y_axis[c % y_axis.size]:g}")
+        raise InputFileError(
+            path, f"not a full grid ({n} rows for {x_axis.size} {xkey} x {y_axis.size} {ykey} values): "
+            + "; ".join(problems))
+    z = np.empty((x_axis.size, y_axis.size))
     z[i, j] = t[zkey]
-    if np.isnan(z).any():
-        raise InputFileError(path, f"duplicated ({xkey}, {ykey}) points: the grid is incomplete")
     return x_axis, y_axis, z
 
 

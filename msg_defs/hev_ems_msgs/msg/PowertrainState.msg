@@ -1,5 +1,6 @@
 # What the plant did during one step (sim -> all), SI units, values as applied after saturation.
 
+# The FLAG_* values are those of hev_ems_ros/plant.py (one source of truth; a test pins them).
 # flags bit: engine torque clipped to its limit.
 uint8 FLAG_ENGINE_TORQUE_LIMIT = 1
 # flags bit: machine torque clipped to its limit.
@@ -10,12 +11,12 @@ uint8 FLAG_BATTERY_LIMIT = 4
 uint8 FLAG_OVER_TORQUE = 8
 # flags bit: engine on with shaft speed above its maximum (gear error), engine declutched.
 uint8 FLAG_GEAR_ERROR = 16
-# flags bit: state of energy left the vehicle's SoE window.
+# flags bit: machine torque moved so that the SoE stays inside the vehicle's SoE window.
 uint8 FLAG_SOE_LIMIT = 32
 # flags bit: no EMS reply in time; the sim applied its declared fallback split.
 uint8 FLAG_FALLBACK = 64
-# flags bit: the battery could not deliver the requested power at all (OCV^2 < 4 R P).
-uint8 FLAG_BATTERY_INFEASIBLE = 128
+# flags bit: the battery could not supply the accessory load; its limits held (plant AUX_SHED).
+uint8 FLAG_AUX_SHED = 128
 
 # stamp = simulation time at the start of the step; frame_id unused.
 std_msgs/Header header

@@ -1,0 +1,414 @@
+"""The convex program of PAPER.md Eq. 29 (section 3.1), in cvxpy + Clarabel, vectorised over the steps.
+
+Given the engine on/off sequence (``engine_on=None``: always on, the paper's case 1; an array: fixed
+beforehand, the paper's PMP/CVX), the program over the steps k = 0..N-1 is
+
+    min   sum_k dt_k (a0_k e_k + a1_k T_i,k + a2_k T_i,k^2)            fitted fuel energy (Eq. 25)
+          - eps sum_k dt_k w_k (-T_b,k)                                 tiny reward for friction braking
+    s.t.  T_dem,k = k_em T_e,k + c_k T_i,k + T_b,k,   T_b,k <= 0         shaft balance (Eq. 6, PLANT.md)
+          0 <= T_i,k <= c_k T_max(w_eng,k)  (0 when T_dem,k < 0)        engine torque
+          T_min(w_e,k) <= T_e,k <= T_max(w_e,k)                         machine torque (0 at w_e = 0 / overspeed)
+          P_e,k >= b0_k + b1_k T_e,k + b2_k T_e,k^2                      relaxed machine power (Eq. 26)
+          P_e,k + P_aux <= OCV i_k - R i_k^2                             relaxed battery (Eq. 24, frozen OCV, R)
+          i_min <= i_k <= min(i_max, OCV / 2R)                          current (Eq. 10)
+          SoE_k+1 = SoE_k - OCV i_k dt_k / E_max                        Eq. 9
+          SoE_min <= SoE_k <= SoE_max,  SoE_0 given, SoE_N = target      Eq. 11
+
+``c_k`` = 1 when the engine is on and drives the shaft (coupled, idle <= w <= max, or slipping below
+idle with a gear in and the shaft turning), else 0. On but not driving (standstill, neutral, above
+max speed) it burns the idle fuel a0(w_idle) and gives no torque. On and coupled while the shaft
+needs braking (T_dem < 0) it burns a0(w) with T_i = 0 (PLANT.md, Engine): no load-point shifting
+into the generator while braking, as in the PMP. Fuel coefficients are taken at
+the engine speed (w, or w_idle when slipping), electric ones at the shaft speed (ConvexModel
+convention); where the machine cannot give torque (w_e = 0, or above its max speed) T_e = 0 and
+P_e >= 0 (the plant's P_e(T = 0) = 0).
+
+Scaling (Clarabel reports numerical trouble in raw SI): torques in 100 N m, current in 100 A,
+power in 10 kW, SoE in percent, objective in MJ of fuel.
+
+Relaxations and waste. Both relaxed inequalities are tight whenever battery energy has a positive
+price (s > 0): a slack would only throw away charge. When energy is in surplus (s = 0 locally:
+the SoE window or the final-SoE equality forces energy to be dumped) the problem is degenerate:
+friction brake, a loose P_e and a loose battery inequality all waste energy for free and an
+interior-point solver spreads the waste among them. The reward ``eps`` (default 1e-3 W of fuel per
+W of friction-braking power, far below any positive s) breaks the tie in favour of the brake,
+which the plant can actually apply; the slacks are reported per step (``info``) so a remaining
+loose step is visible.
+
+Dual of the SoE dynamics -> equivalence factor. With the dynamics written as
+g_k = x_k+1 - x_k + alpha_k i_k = 0 (x = 100 SoE, scaled units) and y_k = cvxpy's dual value of
+g_k, raising SoE at step k by delta percent changes the optimal scaled cost by -y_k delta... the
+sign is fixed by test (finite difference on the target). The price of one joule of chemical
+battery energy (OCV i dt) in joules of fuel is
+
+    s_out,k = y_k * J_scale / (E_max / 100)
+
+(J_scale = 1e6 J the objective unit, E_max / 100 the joules in one SoE percent). The PMP
+Hamiltonian H = P_fuel + s P_batt neglects battery losses (OCV i ~ P_batt, PAPER.md Eq. 27), so
+its s is the same price and s_out is directly comparable with it: ``compare_equivalence_factor``.
+s_out is constant over the steps where the SoE window is not active; it jumps where it is.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..convex_model import ConvexModel, fit_convex_model
+from ..errors import InfeasibleError, SolverError, UserError
+from ..plant import Controls
+from ..vehicle.model import Vehicle
+from .base import StrategyResult
+
+T_SCALE_NM = 100.0
+I_SCALE_A = 100.0
+P_SCALE_W = 1e4
+J_SCALE_J = 1e6
+X_SCALE = 100.0  # SoE in percent
+
+#: friction-braking reward, W of fuel per W of braking power (see module docstring)
+BRAKE_REWARD = 1e-3
+#: a relaxed inequality counts as loose above this slack, W
+SLACK_TOLERANCE_W = 1.0
+
+
+@dataclass(frozen=True)
+class StepData:
+    """Per-step data of the program (arrays of length N, SI), from the demand, vehicle and on/off."""
+
+    dt_s: np.ndarray
+    time_s: np.ndarray
+    shaft_speed_radps: np.ndarray
+    shaft_torque_nm: np.ndarray
+    engine_on: np.ndarray
+    drives: np.ndarray  # c_k
+    engine_torque_max_nm: np.ndarray  # 0 where the engine does not drive
+    machine_torque_min_nm: np.ndarray
+    machine_torque_max_nm: np.ndarray
+    a0: np.ndarray  # includes e_on (0 when off)
+    a1: np.ndarray
+    a2: np.ndarray
+    b0: np.ndarray
+    b1: np.ndarray
+    b2: np.ndarray
+    k_em: float
+
+
+def step_data(vehicle: Vehicle, demand, engine_on: np.ndarray, model: ConvexModel) -> StepData:
+    """Classify every step (engine drives or not, limits) and evaluate the fitted coefficients."""
+    eng, mach = vehicle.engine, vehicle.machine
+    w = np.asarray(demand.shaft_speed_radps, dtype=float)
+    gear = np.asarray(demand.gear)
+    on = np.asarray(engine_on, dtype=bool)
+    w_idle, w_max = eng.idle_speed_radps, eng.max_speed_radps
+    coupled = on & (w >= w_idle) & (w <= w_max)
+    slipping = on & (w > 0.0) & (w < w_idle) & (gear > 0)
+    drives = coupled | slipping
+    w_eng = np.where(coupled, w, w_idle)
+    t_dem = np.asarray(demand.shaft_torque_nm, dtype=float)
+    # PLANT.md, Engine: on and coupled while the shaft needs braking, T_i = 0 (no load-point shifting
+    # into the generator during braking; the plant would allow it, the convention forbids it)
+    ti_max = np.where(drives & (t_dem >= 0.0), np.maximum(eng.max_torque_nm(w_eng), 0.0), 0.0)
+    a0, a1, a2, *_ = model.coefficients(w_eng)
+    a0 = np.where(on, a0, 0.0)
+    a1 = np.where(drives, a1, 0.0)
+    a2 = np.where(drives, a2, 0.0)
+    k_em = float(mach.speed_ratio_to_engine)
+    w_e = k_em * w
+    active = (w_e > 0.0) & (w_e <= mach.max_speed_radps)
+    te_min = np.where(active, np.minimum(mach.min_torque_nm(w_e), 0.0), 0.0)
+    te_max = np.where(active, np.maximum(mach.max_torque_nm(w_e), 0.0), 0.0)
+    _, _, _, b0, b1, b2 = model.coefficients(w)
+    zero = np.zeros_like(w)
+    return StepData(
+        dt_s=np.asarray(demand.dt_s, dtype=float), time_s=np.asarray(demand.time_s, dtype=float),
+        shaft_speed_radps=w, shaft_torque_nm=t_dem, engine_on=on,
+        drives=drives, engine_torque_max_nm=ti_max, machine_torque_min_nm=te_min, machine_torque_max_nm=te_max,
+        a0=a0, a1=a1, a2=a2, b0=np.where(active, b0, zero), b1=np.where(active, b1, zero),
+        b2=np.where(active, np.maximum(b2, 0.0), zero), k_em=k_em)
+
+
+def _quad_min(b0, b1, b2, lo, hi):
+    """min of b0 + b1 T + b2 T^2 (b2 >= 0) over [lo, hi], elementwise."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vertex = np.where(b2 > 0.0, -b1 / (2.0 * b2), np.where(b1 > 0.0, lo, hi))
+    t = np.clip(vertex, lo, hi)
+    return b0 + b1 * t + b2 * t * t
+
+
+def _current_for_power(ocv: float, r: float, p: np.ndarray) -> np.ndarray:
+    """Smallest i with OCV i - R i^2 >= p (p <= OCV^2 / 4R)."""
+    disc = np.maximum(ocv * ocv - 4.0 * r * p, 0.0)
+    return 2.0 * p / (ocv + np.sqrt(disc))
+
+
+def _where(data: StepData, k: int) -> str:
+    return f"step {k} (t = {data.time_s[k]:g} s)"
+
+
+def check_feasibility(data: StepData, model: ConvexModel, soe0: float, soe_target: float,
+                      soe_limits: tuple[float, float]) -> dict:
+    """Per-step and SoE-reachability checks of the (relaxed) program; InfeasibleError naming the limit.
+
+    The reachable SoE set of the relaxed model is an interval propagated step by step exactly: the
+    most charge a step can take is at the least battery power its torque limits allow (engine at
+    full torque, friction brake absorbing the rest), bounded by the charge current limit; the most
+    discharge is at the discharge current limit (the relaxation may waste). Returns the reachable
+    final interval.
+    """
+    lo, hi = soe_limits
+    tol = 1e-6 * np.maximum(1.0, np.abs(data.shaft_torque_nm))
+    t_cap = data.k_em * data.machine_torque_max_nm + np.where(data.drives, data.engine_torque_max_nm, 0.0)
+    short = data.shaft_torque_nm - t_cap > tol
+    if np.any(short):
+        k = int(np.argmax(short))
+        eng = "engine off" if not data.engine_on[k] else (
+            "engine on" if data.drives[k] else "engine on but not driving the shaft")
+        raise InfeasibleError(
+            f"{_where(data, k)}: shaft torque demand {data.shaft_torque_nm[k]:.1f} N m exceeds what the machines "
+            f"can give ({eng}: engine max {data.engine_torque_max_nm[k]:.1f} N m + machine max "
+            f"{data.k_em * data.machine_torque_max_nm[k]:.1f} N m at the shaft)")
+    ocv, r = model.ocv_v, model.r_ohm
+    i_hi = min(model.i_max_a, ocv / (2.0 * r))
+    p_hi = ocv * i_hi - r * i_hi * i_hi
+    te_lo = np.maximum(data.machine_torque_min_nm,
+                       (data.shaft_torque_nm - data.engine_torque_max_nm) / data.k_em)
+    te_lo = np.minimum(te_lo, data.machine_torque_max_nm)
+    p_need = _quad_min(data.b0, data.b1, data.b2, te_lo, data.machine_torque_max_nm) + model.accessory_power_w
+    over = p_need > p_hi * (1.0 + 1e-9)
+    if np.any(over):
+        k = int(np.argmax(over))
+        raise InfeasibleError(
+            f"{_where(data, k)}: needs at least {p_need[k]:.0f} W from the battery, beyond its discharge "
+            f"limit {p_hi:.0f} W (current limit {i_hi:.1f} A, frozen OCV {ocv:.1f} V, R {r:.3f} ohm)")
+    i_lo = np.maximum(model.i_min_a, _current_for_power(ocv, r, p_need))
+    alpha = ocv * data.dt_s / model.energy_j
+    x_lo, x_hi = float(soe0), float(soe0)
+    for k in range(alpha.size):  # interval propagation: 2 floats per step
+        x_hi = min(hi, x_hi - alpha[k] * i_lo[k])
+        x_lo = max(lo, x_lo - alpha[k] * i_hi)
+        if x_hi < lo - 1e-12:
+            raise InfeasibleError(
+                f"{_where(data, k)}: the SoE falls below its minimum {lo:g} even charging as much as the "
+                f"torque and current limits allow from the start (engine on/off as given)")
+    if soe_target > x_hi + 1e-9:
+        raise InfeasibleError(
+            f"SoE target {soe_target:g} unreachable: at most {x_hi:.4f} at the end of the cycle, charging as "
+            f"much as the engine torque and the charge current limit ({model.i_min_a:.1f} A) allow")
+    if soe_target < x_lo - 1e-9:
+        raise InfeasibleError(
+            f"SoE target {soe_target:g} unreachable: at least {x_lo:.4f} at the end of the cycle even at the "
+            f"discharge current limit ({i_hi:.1f} A)")
+    return {"soe_final_reachable": [x_lo, x_hi]}
+
+
+def _validate(vehicle: Vehicle, demand, soe0, engine_on, soe_target) -> tuple[np.ndarray, float, float]:
+    n = int(np.asarray(demand.dt_s).size)
+    if n < 1:
+        raise UserError("the demand has no steps")
+    lo, hi = vehicle.battery.soe_limits
+    for name, v in (("soe0", soe0), ("soe_target", soe_target)):
+        if not (isinstance(v, (int, float, np.floating)) and lo - 1e-12 <= float(v) <= hi + 1e-12):
+            raise UserError(f"{name} must be a number inside the battery's soe_limits [{lo:g}, {hi:g}], got {v!r}")
+    if engine_on is None:
+        on = np.ones(n, dtype=bool)
+    else:
+        on = np.asarray(engine_on)
+        if on.shape != (n,):
+            raise UserError(f"engine_on must have one entry per step ({n}), got shape {on.shape}")
+        on = on.astype(bool)
+    return on, float(soe0), float(soe_target)
+
+
+def build_problem(data: StepData, model: ConvexModel, soe0: float, soe_target: float,
+                  soe_limits: tuple[float, float], brake_reward: float = BRAKE_REWARD):
+    """The scaled cvxpy problem, vectorised: one constraint per kind, no loop over steps.
+
+    Variables: T_i, T_e, P_e, i, SoE (5N + 1). P_batt = P_e + P_aux and T_b = T_dem - k_em T_e - c T_i
+    (<= 0) are affine expressions, not variables (fewer rows, same program). The two relaxed
+    quadratic inequalities are written directly as 3-dimensional second-order cones,
+    ``q >= u^2  <=>  ||(2u, q - 1)|| <= q + 1``, one cone per step (cvxpy's ``square`` would add an
+    auxiliary variable per step and take ~40 % longer in Clarabel). Returns (problem, handles).
+    """
+    import cvxpy as cp
+
+    n = data.dt_s.size
+    ts, is_, ps = T_SCALE_NM, I_SCALE_A, P_SCALE_W
+    dt = data.dt_s
+    ti = cp.Variable(n, name="engine_torque")
+    te = cp.Variable(n, name="machine_torque")
+    pe = cp.Variable(n, name="machine_power")
+    i = cp.Variable(n, name="battery_current")
+    x = cp.Variable(n + 1, name="soe_pct")
+    ocv, r = model.ocv_v, model.r_ohm
+    i_hi = min(model.i_max_a, ocv / (2.0 * r))
+    lo, hi = soe_limits
+    alpha = X_SCALE * ocv * is_ * dt / model.energy_j
+    c = data.drives.astype(float)
+
+    fuel = (cp.sum(cp.multiply(dt * data.a1 * ts / J_SCALE_J, ti))
+            + cp.sum(cp.multiply(dt * data.a2 * ts * ts / J_SCALE_J, cp.square(ti)))
+            + float(np.sum(dt * data.a0)) / J_SCALE_J)
+    tb = data.shaft_torque_nm / ts - data.k_em * te - cp.multiply(c, ti)  # friction brake, scaled
+    reward = cp.sum(cp.multiply(brake_reward * dt * data.shaft_speed_radps * ts / J_SCALE_J, tb))  # tb <= 0
+    # P_e >= b0 + b1 T_e + b2 T_e^2 (scaled):  q1 = P_e - b0 - b1 T_e >= (sqrt(b2) T_e)^2
+    q1 = pe - data.b0 / ps - cp.multiply(data.b1 * ts / ps, te)
+    u1 = cp.multiply(np.sqrt(data.b2 / ps) * ts, te)
+    # P_e + P_aux <= OCV i - R i^2 (scaled):  q2 = OCV i - P_e - P_aux >= (sqrt(R) i)^2
+    q2 = ocv * is_ / ps * i - pe - model.accessory_power_w / ps
+    u2 = np.sqrt(r / ps) * is_ * i
+    cons = {
+        "brake": tb <= 0.0,
+        "engine_lo": ti >= 0.0,
+        "engine_hi": ti <= data.engine_torque_max_nm / ts,
+        "machine_lo": te >= data.machine_torque_min_nm / ts,
+        "machine_hi": te <= data.machine_torque_max_nm / ts,
+        "machine_power": cp.SOC(q1 + 1.0, cp.vstack([2.0 * u1, q1 - 1.0]), axis=0),
+        "battery_power": cp.SOC(q2 + 1.0, cp.vstack([2.0 * u2, q2 - 1.0]), axis=0),
+        "current_lo": i >= model.i_min_a / is_,
+        "current_hi": i <= i_hi / is_,
+        "dynamics": x[1:] == x[:-1] - cp.multiply(alpha, i),
+        "soe_window_lo": x[1:] >= X_SCALE * lo,
+        "soe_window_hi": x[1:] <= X_SCALE * hi,
+        "soe_initial": x[0] == X_SCALE * soe0,
+        "soe_final": x[n] == X_SCALE * soe_target,
+    }
+    problem = cp.Problem(cp.Minimize(fuel + reward), list(cons.values()))
+    return problem, {"ti": ti, "te": te, "pe": pe, "i": i, "x": x, "fuel": fuel, "cons": cons, "i_hi": i_hi}
+
+
+def split_controls(data: StepData, ti_nm: np.ndarray, te_nm: np.ndarray) -> Controls:
+    """Controls for the plant from solver torques: clipped to the limits, brake = what balances exactly.
+
+    A positive residual (solver round-off) goes to the machine, then the engine, within their limits.
+    """
+    ti = np.clip(ti_nm, 0.0, data.engine_torque_max_nm)
+    te = np.clip(te_nm, data.machine_torque_min_nm, data.machine_torque_max_nm)
+    c = data.drives.astype(float)
+    k = data.k_em
+    r = data.shaft_torque_nm - (k * te + c * ti)
+    room_e = k * (data.machine_torque_max_nm - te)
+    add_e = np.clip(r, 0.0, room_e)
+    te = te + add_e / k
+    r = r - add_e
+    add_i = np.where(data.drives, np.clip(r, 0.0, data.engine_torque_max_nm - ti), 0.0)
+    ti = ti + add_i
+    r = r - add_i
+    brake = np.minimum(r, 0.0)
+    return Controls.from_arrays(data.engine_on, np.where(data.drives, ti, 0.0), te, brake)
+
+
+def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, model: ConvexModel | None = None,
+                 soe_target: float | None = None, brake_reward: float = BRAKE_REWARD) -> StrategyResult:
+    """Solve Eq. 29 for the given on/off (None: engine always on). Method "cvx".
+
+    Raises InfeasibleError (a step's torque or battery demand beyond the limits, SoE target out of
+    reach; checked before the solver) and SolverError (status other than ``optimal``).
+    ``info``: status, compile_s, solve_s, objective fuel (convex model), slacks, s_out (see module doc).
+    """
+    import cvxpy as cp
+
+    t_start = time.perf_counter()
+    target = soe0 if soe_target is None else soe_target
+    on, soe0, target = _validate(vehicle, demand, soe0, engine_on, target)
+    if model is None:
+        model = fit_convex_model(vehicle)
+    soe_limits = tuple(float(v) for v in vehicle.battery.soe_limits)
+    data = step_data(vehicle, demand, on, model)
+    reach = check_feasibility(data, model, soe0, target, soe_limits)
+    problem, v = build_problem(data, model, soe0, target, soe_limits, brake_reward)
+    try:
+        problem.solve(solver=cp.CLARABEL)
+    except cp.error.SolverError as exc:
+        raise SolverError(f"convex program: Clarabel failed: {exc}") from exc
+    status = problem.status
+    if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+        raise InfeasibleError(f"convex program infeasible (solver status {status}) although every per-step check "
+                              f"passed: the SoE window and target {target:g} cannot be met together")
+    if status != cp.OPTIMAL:
+        raise SolverError(f"convex program: Clarabel status {status!r} (wanted 'optimal')")
+    wall = time.perf_counter() - t_start
+    stats = problem.solver_stats
+    solve_s = float(stats.solve_time) if stats.solve_time is not None else float("nan")
+    compile_s = float(getattr(problem, "compilation_time", float("nan")) or float("nan"))
+
+    ti = v["ti"].value * T_SCALE_NM
+    te = v["te"].value * T_SCALE_NM
+    pe = v["pe"].value * P_SCALE_W
+    i = v["i"].value * I_SCALE_A
+    soe = v["x"].value / X_SCALE
+    controls = split_controls(data, ti, te)
+    slack = relaxation_slacks(data, model, te, pe, i)
+    s_out = equivalence_factor_from_dual(v["cons"]["dynamics"].dual_value, model)
+    dt = data.dt_s
+    fuel_w = data.a0 + data.a1 * ti + data.a2 * ti * ti
+    fuel_g = float(np.sum(fuel_w * dt) / model.fuel_lhv_j_per_g)
+    brake_j = float(np.sum(-np.minimum(controls.brake_torque_nm, 0.0) * data.shaft_speed_radps * dt))
+    info = {
+        "status": status,
+        "solver": "CLARABEL",
+        "engine_always_on": engine_on is None,
+        "compile_s": compile_s,
+        "solve_s": solve_s,
+        "wall_s": wall,
+        "iterations": int(stats.num_iters) if stats.num_iters is not None else None,
+        "objective_fuel_g": fuel_g,  # fitted fuel of the convex solution
+        "objective_fuel_l_per_100km": (fuel_g / vehicle.engine.fuel_density_g_per_l / (demand.distance_m / 1000.0)
+                                       * 100.0 if demand.distance_m > 0 else float("nan")),
+        "soe_target": target,
+        "soe_final_model": float(soe[-1]),
+        "soe_model": soe[1:].tolist(),
+        "soe_final_reachable": reach["soe_final_reachable"],
+        "brake_reward": brake_reward,
+        "friction_brake_energy_j": brake_j,
+        **slack,
+        "s_out": s_out.tolist(),
+        "s_out_median": float(np.median(s_out)),
+        "s_out_min": float(np.min(s_out)),
+        "s_out_max": float(np.max(s_out)),
+        "s_out_definition": "dual of the SoE dynamics in J of fuel per J of chemical battery energy (OCV i dt); "
+                            "comparable with PMP's s in H = P_fuel + s P_batt (losses neglected)",
+    }
+    return StrategyResult(method="cvx", controls=controls, cpu_s=time.perf_counter() - t_start,
+                          engine_onoff=engine_on is not None, info=info)
+
+
+def relaxation_slacks(data: StepData, model: ConvexModel, te_nm, pe_w, i_a, tol_w: float = SLACK_TOLERANCE_W) -> dict:
+    """Per-step slack of both relaxed inequalities (W) and the steps where it exceeds ``tol_w``."""
+    fit = data.b0 + data.b1 * te_nm + data.b2 * te_nm * te_nm
+    slack_pe = pe_w - fit
+    slack_batt = model.ocv_v * i_a - model.r_ohm * i_a * i_a - (pe_w + model.accessory_power_w)
+    out = {"slack_tolerance_w": tol_w}
+    for name, s in (("slack_machine_w", slack_pe), ("slack_battery_w", slack_batt)):
+        loose = np.flatnonzero(s > tol_w)
+        out[name] = s.tolist()
+        out[f"{name}_max"] = float(np.max(s))
+        out[f"{name}_loose_steps"] = loose.tolist()
+    total = slack_pe + slack_batt
+    out["slack_total_w_max"] = float(np.max(total))
+    out["slack_loose_steps"] = np.flatnonzero(total > tol_w).tolist()
+    return out
+
+
+def equivalence_factor_from_dual(dual_value, model: ConvexModel) -> np.ndarray:
+    """s_out per step from cvxpy's dual of the scaled dynamics x_k+1 = x_k - alpha i_k (x in percent).
+
+    cvxpy writes ``x[1:] == x[:-1] - alpha i`` as lhs - rhs = 0 and its dual y enters the Lagrangian
+    as f + y (lhs - rhs); one SoE percent gained for free at step k lowers the optimum by y_k (in
+    objective units, MJ), so the price of a joule of chemical energy is y_k J_scale / (E_max / 100).
+    """
+    y = np.asarray(dual_value, dtype=float)
+    return y * J_SCALE_J / (model.energy_j / X_SCALE)
+
+
+def compare_equivalence_factor(s_out: float | np.ndarray, s_pmp: float, rel_tol: float = 0.02) -> dict:
+    """The paper's optimality check s_in = s_out: relative difference of the median s_out to PMP's s."""
+    s = float(np.median(np.asarray(s_out, dtype=float)))
+    rel = abs(s - s_pmp) / max(abs(s_pmp), 1e-12)
+    return {"s_in": float(s_pmp), "s_out": s, "rel_diff": rel, "rel_tol": rel_tol, "match": bool(rel <= rel_tol)}
+
+
+__all__ = ["BRAKE_REWARD", "SLACK_TOLERANCE_W", "StepData", "build_problem", "check_feasibility",
+           "compare_equivalence_factor", "equivalence_factor_from_dual", "relaxation_slacks", "solve_convex",
+           "split_controls", "step_data"]

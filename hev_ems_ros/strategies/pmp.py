@@ -1,0 +1,634 @@
+"""Analytical PMP on the convex model (PAPER.md "Analytical PMP"; paper section 3.2 and 4, Eq. 27-34).
+
+Hamiltonian (lossless, the paper's Eq. 27 with battery losses neglected), per step, with the machine
+torque T_e as the decision and T_i = T_dem - k_em T_e (k_em = ``speed_ratio_to_engine``):
+
+    H_on(T_e)  = a0 + a1 T_i + a2 T_i^2 + s (b0 + b1 T_e + b2 T_e^2 + P_aux)
+    H_off      = s (b0 + b1 T_off + b2 T_off^2 + P_aux),   T_off = T_dem / k_em
+
+Eq. 28 generalised to k_em: dH_on/dT_e = 0 gives
+
+    T_e* = (2 k a2 T_dem + k a1 - s b1) / (2 (k^2 a2 + s b2)),
+
+clipped to the intersection of: machine limits [T_min, T_max] at k_em w; the frozen battery's power
+window (P_batt = b-fit + P_aux within [OCV i_min - R i_min^2, OCV i_max - R i_max^2], converted to
+torques on the increasing branch of the b-fit); and the engine's range 0 <= T_i <= T_max (T_max(w)
+coupled, T_max(w_idle) slipping below idle). H_on is a convex quadratic on an interval, so the clipped
+point is the constrained optimum. The engine is on iff H_on(T_e*) <= H_off; H_off is +inf where pure
+electric is infeasible (beyond the machine or battery), so there the engine must be on.
+
+PLANT.md engine rules:
+- 0 < w < w_idle with a gear: an on engine slips at idle speed (fuel coefficients of idle speed, which
+  the convex model already holds there; T_i <= T_max(w_idle)).
+- w = 0 or neutral (standstill): on means idle fuel a0(w_idle), T_i = 0, T_e = 0; T_brake = T_dem.
+- above the engine max speed the engine cannot drive: on means idle fuel and no torque.
+- braking (T_dem < 0, shaft turning): T_i = 0, regenerate down to the machine/battery limit, the rest is
+  friction brake T_brake <= 0. The electric part does not depend on the engine state, so on costs a0:
+  off in the on/off case.
+Every commanded split balances T_dem = k_em T_e + c T_i + T_brake exactly, except where the demand is
+beyond engine + machine + battery together (counted as ``unmet_steps``; the plant flags them).
+
+Engine-on thresholds (paper Eq. 32-33, PAPER.md erratum): minimising H_on over T_i without active
+limits, H_on - H_off = a0 - (a1 - s b1' - 2 s b2' T_dem)^2 / (4 (a2 + s b2')) with b1' = b1 / k,
+b2' = b2 / k^2, so on iff T_dem <= T1 or T_dem >= T2,
+T1,2 = (a1 - s b1' -/+ 2 sqrt(a0 (a2 + s b2'))) / (2 s b2') (``engine_on_thresholds``).
+
+Equivalence factor: SoE_N(s) on the convex model (frozen OCV, R: P_batt = OCV i - R i^2,
+SoE' = SoE - OCV i dt / E_max) is nondecreasing in s. Bisection on a checked bracket in
+[0, S_MAX]. With on/off, SoE_N(s) jumps (paper Fig. 5); when the bisection collapses onto a jump
+(s2 - s1 <= 1e-12 s2, i.e. at machine precision) without meeting the target, the paper's switching
+time (Eq. 34) is used: s1 before t_s, s2 after. SoE_N(t_s) is nonincreasing in t_s; the step m in which
+it crosses the target is found from the cumulative sums, then WITHIN step m the machine torque is
+set (engine on, inside the on-interval that contains both the s1 and s2 decisions) so that the step's
+SoE change is exactly the one needed. That is the same energy as splitting step m in time at
+t_s = t_m + theta dt_m (theta reported), but with controls that stay constant over the step, as the
+plant requires. The target is then met to rounding on the convex model.
+
+Variant ``battery_losses=True``: H = P_fuel + s OCV i(P_batt), i from Eq. 7 with the frozen R;
+minimised over T_e by projected Newton steps from the lossless optimum (H stays convex in T_e).
+
+The per-step rule exists twice: ``pmp_decide`` (numpy, whole arrays) and ``ScalarPmpRule.decide``
+(pure Python, one step, for the online EMS); tests pin them together.
+"""
+from __future__ import annotations
+
+import math
+import time
+from bisect import bisect_right
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..convex_model import ConvexModel, fit_convex_model
+from ..errors import InfeasibleError, SolverError, UserError
+from ..plant import Controls
+from ..vehicle.model import Vehicle
+from .base import StrategyResult
+
+S_MAX = 1000.0  # widest equivalence factor tried (dimensionless: W of fuel per W of battery power)
+SOE_TOL = 1e-10  # bisection stops when |SoE_N - target| <= SOE_TOL
+S_REL_TOL = 1e-12  # ... or when the bracket is this narrow (relative): a jump
+NEWTON_STEPS = 6
+
+
+# ---------------------------------------------------------------------------------------------
+# per-step data that does not depend on s
+
+
+@dataclass
+class PmpSteps:
+    """Everything about the steps that does not depend on s (computed once per solve)."""
+
+    k_em: float
+    t_dem: np.ndarray
+    a0: np.ndarray  # fuel coefficients at the engine's speed; a0 is the idle a0 where the engine cannot drive
+    a1: np.ndarray
+    a2: np.ndarray
+    b0: np.ndarray
+    b1: np.ndarray
+    b2: np.ndarray
+    standstill: np.ndarray  # w <= 0 or neutral
+    braking: np.ndarray  # T_dem < 0, shaft turning
+    traction: np.ndarray  # the rest
+    te_lo: np.ndarray  # engine-on interval for T_e (traction)
+    te_hi: np.ndarray
+    on_ok: np.ndarray  # the demand can be met with the engine on
+    te_off: np.ndarray  # T_e with the engine off (clipped where infeasible)
+    off_ok: np.ndarray
+    te_brake: np.ndarray  # T_e when braking / at standstill
+    ti_max: np.ndarray  # engine torque limit (0 where it cannot drive)
+    n0: np.ndarray  # Eq. 28 numerator without s: 2 k a2 T_dem + k a1
+    d0: np.ndarray  # Eq. 28 denominator / 2 without s: k^2 a2
+    p_off: np.ndarray  # P_batt (b-fit + P_aux) with the engine off
+    p_brake: np.ndarray  # P_batt when braking / at standstill
+    p_aux_w: float
+    ocv_v: float
+    r_ohm: float
+
+
+def battery_power_limits_w(model: ConvexModel) -> tuple[float, float]:
+    """(P_lo <= 0, P_hi >= 0) of the frozen battery at its current limits (P = OCV i - R i^2)."""
+    ocv, r = model.ocv_v, model.r_ohm
+    i_max = min(model.i_max_a, ocv / (2.0 * r))
+    i_min = model.i_min_a
+    return ocv * i_min - r * i_min * i_min, ocv * i_max - r * i_max * i_max
+
+
+def _larger_root(b0, b1, b2, p):
+    """Larger T with b0 + b1 T + b2 T^2 = p (stable form), and whether it exists."""
+    x = p - b0
+    disc = b1 * b1 + 4.0 * b2 * x
+    with np.errstate(invalid="ignore", divide="ignore"):
+        denom = b1 + np.sqrt(np.maximum(disc, 0.0))
+        root = 2.0 * x / np.where(denom != 0.0, denom, 1.0)
+    ok = (disc >= 0.0) & (denom != 0.0) & ~((b2 == 0.0) & (b1 <= 0.0))
+    return root, ok
+
+
+def _battery_torque_bounds(model: ConvexModel, b0, b1, b2, window_w=None):
+    p_lo, p_hi = battery_power_limits_w(model) if window_w is None else window_w
+    pa = model.accessory_power_w
+    hi, hi_ok = _larger_root(b0, b1, b2, p_hi - pa)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vertex = np.where(b2 > 0.0, -b1 / np.where(b2 > 0.0, 2.0 * b2, 1.0), np.inf)
+    hi = np.where(hi_ok, hi, np.where((b2 == 0.0) & (b1 <= 0.0), np.inf, vertex))
+    lo, lo_ok = _larger_root(b0, b1, b2, p_lo - pa)
+    lo = np.where(lo_ok, lo, -np.inf)
+    return lo, hi
+
+
+def step_limits(model: ConvexModel, shaft_speed_radps, gear, vehicle: Vehicle | None = None):
+    """(engine T_max or 0 where it cannot drive, machine T_min, machine T_max) per step.
+
+    With ``vehicle`` the true curves (what the plant clips to); else the model's node values
+    interpolated in speed (close, but may exceed the true limit between nodes).
+    """
+    w = np.asarray(shaft_speed_radps, dtype=float)
+    gear = np.asarray(gear)
+    k = model.speed_ratio_to_engine
+    w_idle, w_max = model.engine_idle_speed_radps, model.engine_max_speed_radps
+    can_drive = (gear > 0) & (w > 0.0) & (w <= w_max)
+    w_e = k * w
+    over = w_e > model.machine_max_speed_radps
+    if vehicle is not None:
+        t_eng = vehicle.engine.max_torque_nm(np.clip(w, w_idle, w_max))
+        m_lo = vehicle.machine.min_torque_nm(w_e)
+        m_hi = vehicle.machine.max_torque_nm(w_e)
+    else:
+        sp = model.speeds_radps
+        t_eng = np.interp(w, sp, model.engine_torque_max_nm)
+        m_lo = np.interp(w, sp, model.machine_torque_min_nm)
+        m_hi = np.interp(w, sp, model.machine_torque_max_nm)
+    t_eng = np.where(can_drive, np.maximum(t_eng, 0.0), 0.0)
+    m_lo = np.where(over, 0.0, np.minimum(m_lo, 0.0))
+    m_hi = np.where(over, 0.0, np.maximum(m_hi, 0.0))
+    return t_eng, m_lo, m_hi, can_drive
+
+
+def prepare_steps(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear,
+                  vehicle: Vehicle | None = None, battery_window_w=None) -> PmpSteps:
+    """The s-independent part of the rule, vectorised over steps.
+
+    ``battery_window_w``: (P_lo, P_hi) of P_batt, scalars or per step; default the frozen battery's.
+    """
+    w, t, gear = np.broadcast_arrays(np.asarray(shaft_speed_radps, dtype=float),
+                                     np.asarray(shaft_torque_nm, dtype=float), np.asarray(gear))
+    k = model.speed_ratio_to_engine
+    a0, a1, a2, b0, b1, b2 = model.coefficients(w)
+    a0_idle = float(model.coefficients(model.engine_idle_speed_radps)[0])
+    ti_max, m_lo, m_hi, can_drive = step_limits(model, w, gear, vehicle)
+    a0 = np.where(can_drive, a0, a0_idle)
+    bat_lo, bat_hi = _battery_torque_bounds(model, b0, b1, b2, battery_window_w)
+    e_lo = np.maximum(m_lo, bat_lo)
+    e_hi = np.minimum(m_hi, bat_hi)
+    standstill = (w <= 0.0) | (gear <= 0)
+    braking = ~standstill & (t < 0.0)
+    traction = ~standstill & ~braking
+    te_full = t / k
+    tol = 1e-9 * np.maximum(1.0, np.abs(te_full))
+    off_ok = (te_full >= e_lo - tol) & (te_full <= e_hi + tol)
+    te_off = np.minimum(np.maximum(te_full, e_lo), e_hi)
+    lo = np.maximum(e_lo, (t - ti_max) / k)
+    hi = np.minimum(e_hi, te_full)
+    on_ok = lo <= hi + tol
+    # beyond engine + machine + battery: most electric assist that does not exceed T_dem
+    hi = np.where(on_ok, hi, np.minimum(e_hi, te_full))
+    lo = np.where(on_ok, np.minimum(lo, hi), hi)
+    te_brake = np.minimum(np.maximum(te_full, e_lo), 0.0)
+    te_brake = np.where(standstill, 0.0, te_brake)
+    pa = model.accessory_power_w
+    return PmpSteps(k_em=k, t_dem=t, a0=a0, a1=a1, a2=a2, b0=b0, b1=b1, b2=b2, standstill=standstill,
+                    braking=braking, traction=traction, te_lo=lo, te_hi=hi, on_ok=on_ok, te_off=te_off,
+                    off_ok=off_ok, te_brake=te_brake, ti_max=ti_max,
+                    n0=2.0 * k * a2 * t + k * a1, d0=k * k * a2,
+                    p_off=b0 + te_off * (b1 + b2 * te_off) + pa, p_brake=b0 + te_brake * (b1 + b2 * te_brake) + pa,
+                    p_aux_w=pa, ocv_v=model.ocv_v, r_ohm=model.r_ohm)
+
+
+# ---------------------------------------------------------------------------------------------
+# the rule
+
+
+def eq28_machine_torque(a1, a2, b1, b2, t_dem, s, k_em: float = 1.0):
+    """Unconstrained minimiser of H_on over T_e (Eq. 28, generalised to T_dem = k T_e + T_i)."""
+    num = 2.0 * k_em * a2 * t_dem + k_em * a1 - s * b1
+    den = 2.0 * (k_em * k_em * a2 + s * b2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(den > 0.0, num / np.where(den > 0.0, den, 1.0), np.where(num >= 0.0, np.inf, -np.inf))
+
+
+def engine_on_thresholds(a0, a1, a2, b1, b2, s, k_em: float = 1.0, printed: bool = False):
+    """(T_lim1, T_lim2) of Eq. 32-33: engine on iff T_dem <= T_lim1 or T_dem >= T_lim2.
+
+    Valid where no torque limit is active and b2 > 0. ``printed=True`` gives the paper's printed
+    formula (no factor 2 on the root), which the erratum in PAPER.md corrects.
+    """
+    b1p, b2p = b1 / k_em, b2 / (k_em * k_em)
+    root = np.sqrt(a0 * (a2 + s * b2p))
+    root = root if printed else 2.0 * root
+    return (a1 - s * b1p - root) / (2.0 * s * b2p), (a1 - s * b1p + root) / (2.0 * s * b2p)
+
+
+def _te_star(n0, d0, b1, b2, s: float):
+    """Eq. 28 from its precomputed s-free parts (bitwise the same in every code path)."""
+    num = n0 - s * b1
+    den = 2.0 * (d0 + s * b2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(den > 0.0, num / np.where(den > 0.0, den, 1.0), np.where(num >= 0.0, np.inf, -np.inf))
+
+
+def _hamiltonian_electric(p_batt, s, ocv, r, battery_losses: bool):
+    if not battery_losses:
+        return s * p_batt
+    return s * ocv * _current(p_batt, ocv, r)
+
+
+def _current(p_batt, ocv, r):
+    """Eq. 7 with the frozen battery: the root of P = OCV i - R i^2 with the smaller |i|."""
+    disc = np.maximum(ocv * ocv - 4.0 * r * p_batt, 0.0)
+    return 2.0 * p_batt / (ocv + np.sqrt(disc))
+
+
+def _newton_losses(st: PmpSteps, s: float, te: np.ndarray) -> np.ndarray:
+    """Projected Newton on H = P_fuel + s OCV i(P_batt) over T_e in [te_lo, te_hi]."""
+    k, ocv, r = st.k_em, st.ocv_v, st.r_ohm
+    for _ in range(NEWTON_STEPS):
+        ti = st.t_dem - k * te
+        p = st.b0 + te * (st.b1 + st.b2 * te) + st.p_aux_w
+        root = np.sqrt(np.maximum(ocv * ocv - 4.0 * r * p, 1e-12))
+        di = 1.0 / root
+        d2i = 2.0 * r / root**3
+        dp = st.b1 + 2.0 * st.b2 * te
+        g = -k * (st.a1 + 2.0 * st.a2 * ti) + s * ocv * di * dp
+        h = 2.0 * k * k * st.a2 + s * ocv * (d2i * dp * dp + di * 2.0 * st.b2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = np.where(h > 0.0, g / np.where(h > 0.0, h, 1.0), 0.0)
+        te = np.clip(te - step, st.te_lo, st.te_hi)
+    return te
+
+
+def decide_steps(st: PmpSteps, s: float, engine_onoff: bool = True, battery_losses: bool = False):
+    """(engine_on, T_i, T_e, T_brake, P_batt) for all steps at equivalence factor ``s``."""
+    k = st.k_em
+    te_on = np.minimum(np.maximum(_te_star(st.n0, st.d0, st.b1, st.b2, s), st.te_lo), st.te_hi)
+    if battery_losses:
+        te_on = _newton_losses(st, s, te_on)
+    ti_on = np.minimum(st.t_dem - k * te_on, st.ti_max)
+    p_on = st.b0 + te_on * (st.b1 + st.b2 * te_on) + st.p_aux_w
+    p_off = st.p_off
+    if engine_onoff:
+        h_on = st.a0 + ti_on * (st.a1 + st.a2 * ti_on) + _hamiltonian_electric(p_on, s, st.ocv_v, st.r_ohm,
+                                                                                 battery_losses)
+        h_off = np.where(st.off_ok, _hamiltonian_electric(p_off, s, st.ocv_v, st.r_ohm, battery_losses), np.inf)
+        on_trac = (h_on <= h_off) | ~st.off_ok
+        # s-independent cases: the electric part is the same on and off, on costs a0
+        on = np.where(st.traction, on_trac, st.a0 <= 0.0)
+    else:
+        on = np.ones(st.t_dem.shape, dtype=bool)
+        on_trac = on
+    te_trac = np.where(on_trac, te_on, st.te_off)
+    ti = np.where(st.traction & on_trac, ti_on, 0.0)
+    te = np.where(st.traction, te_trac, st.te_brake)
+    tb = np.where(st.traction, 0.0, np.minimum(st.t_dem - k * te, 0.0))
+    p = np.where(st.traction, np.where(on_trac, p_on, p_off), st.p_brake)
+    return on, ti, te, tb, p
+
+
+def pmp_decide(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear, s: float, engine_onoff: bool = True,
+               vehicle: Vehicle | None = None, battery_losses: bool = False):
+    """The PMP decision for arrays of steps: (engine_on, engine_torque_nm, motor_torque_nm, brake_torque_nm).
+
+    ``vehicle`` (optional) gives the true torque limits; without it the model's interpolated ones.
+    """
+    st = prepare_steps(model, shaft_speed_radps, shaft_torque_nm, gear, vehicle)
+    on, ti, te, tb, _ = decide_steps(st, float(s), engine_onoff, battery_losses)
+    return on, ti, te, tb
+
+
+# ---------------------------------------------------------------------------------------------
+# the same rule, one step in pure Python (the online EMS: numpy on length-1 arrays is too slow)
+
+
+class ScalarPmpRule:
+    """``pmp_decide`` (lossless) for one step at a time, without numpy. Tests pin it to ``pmp_decide``."""
+
+    def __init__(self, model: ConvexModel, vehicle: Vehicle | None = None) -> None:
+        self.k = float(model.speed_ratio_to_engine)
+        self.sp = [float(v) for v in model.speeds_radps]
+        self.coef = [[float(v) for v in getattr(model, n)] for n in ("a0", "a1", "a2", "b0", "b1", "b2")]
+        self.w_idle = float(model.engine_idle_speed_radps)
+        self.w_max = float(model.engine_max_speed_radps)
+        self.wm_max = float(model.machine_max_speed_radps)
+        self.p_aux = float(model.accessory_power_w)
+        self.p_lo, self.p_hi = battery_power_limits_w(model)
+        self.a0_idle = self._interp(self.coef[0], self.w_idle)
+        if vehicle is not None:
+            self._t_eng = vehicle.engine.max_torque.scalar
+            self._m_lo = vehicle.machine.min_torque.scalar
+            self._m_hi = vehicle.machine.max_torque.scalar
+        else:
+            t_eng = [float(v) for v in model.engine_torque_max_nm]
+            m_lo = [float(v) for v in model.machine_torque_min_nm]
+            m_hi = [float(v) for v in model.machine_torque_max_nm]
+            # node values are indexed by SHAFT speed: map the machine speed back
+            self._t_eng = lambda w: self._interp(t_eng, w)
+            self._m_lo = lambda w_e: self._interp(m_lo, w_e / self.k)
+            self._m_hi = lambda w_e: self._interp(m_hi, w_e / self.k)
+        self._vehicle = vehicle is not None
+
+    def _interp(self, ys: list[float], x: float) -> float:
+        xs = self.sp
+        if x <= xs[0]:
+            return ys[0]
+        if x >= xs[-1]:
+            return ys[-1]
+        i = bisect_right(xs, x) - 1
+        return (ys[i + 1] - ys[i]) / (xs[i + 1] - xs[i]) * (x - xs[i]) + ys[i]  # np.interp's formula
+
+    @staticmethod
+    def _root(b0: float, b1: float, b2: float, p: float) -> float | None:
+        x = p - b0
+        disc = b1 * b1 + 4.0 * b2 * x
+        denom = b1 + math.sqrt(max(disc, 0.0))
+        if disc < 0.0 or denom == 0.0 or (b2 == 0.0 and b1 <= 0.0):
+            return None
+        return 2.0 * x / denom
+
+    def decide(self, w: float, t_dem: float, gear: int, s: float, engine_onoff: bool = True
+               ) -> tuple[bool, float, float, float]:
+        """(engine_on, engine_torque_nm, motor_torque_nm, brake_torque_nm) for one step."""
+        k = self.k
+        c = self.coef
+        it = self._interp
+        a0, a1, a2 = it(c[0], w), it(c[1], w), it(c[2], w)
+        b0, b1, b2 = it(c[3], w), it(c[4], w), it(c[5], w)
+        can_drive = gear > 0 and 0.0 < w <= self.w_max
+        w_e = k * w
+        if w_e > self.wm_max:
+            m_lo = m_hi = 0.0
+        elif self._vehicle:
+            m_lo, m_hi = min(self._m_lo(w_e), 0.0), max(self._m_hi(w_e), 0.0)
+        else:
+            m_lo, m_hi = min(self._m_lo(w_e), 0.0), max(self._m_hi(w_e), 0.0)
+        if can_drive:
+            ti_max = max(self._t_eng(min(max(w, self.w_idle), self.w_max)) if self._vehicle else self._t_eng(w), 0.0)
+        else:
+            ti_max = 0.0
+            a0 = self.a0_idle
+        r = self._root(b0, b1, b2, self.p_hi - self.p_aux)
+        if r is None:
+            bat_hi = math.inf if (b2 == 0.0 and b1 <= 0.0) else (-b1 / (2.0 * b2) if b2 > 0.0 else math.inf)
+        else:
+            bat_hi = r
+        r = self._root(b0, b1, b2, self.p_lo - self.p_aux)
+        bat_lo = -math.inf if r is None else r
+        e_lo, e_hi = max(m_lo, bat_lo), min(m_hi, bat_hi)
+        te_full = t_dem / k
+        standstill = w <= 0.0 or gear <= 0
+        if standstill or t_dem < 0.0:
+            on = (not engine_onoff) or a0 <= 0.0
+            te = 0.0 if standstill else min(max(te_full, e_lo), 0.0)
+            return on, 0.0, te, min(t_dem - k * te, 0.0)
+        tol = 1e-9 * max(1.0, abs(te_full))
+        off_ok = e_lo - tol <= te_full <= e_hi + tol
+        te_off = min(max(te_full, e_lo), e_hi)
+        lo = max(e_lo, (t_dem - ti_max) / k)
+        hi = min(e_hi, te_full)
+        if lo > hi + tol:  # beyond engine + machine + battery
+            hi = min(e_hi, te_full)
+            lo = hi
+        else:
+            lo = min(lo, hi)
+        num = 2.0 * k * a2 * t_dem + k * a1 - s * b1
+        den = 2.0 * (k * k * a2 + s * b2)
+        te_star = num / den if den > 0.0 else (math.inf if num >= 0.0 else -math.inf)
+        te_on = min(max(te_star, lo), hi)
+        ti_on = min(t_dem - k * te_on, ti_max)
+        if engine_onoff:
+            p_on = b0 + te_on * (b1 + b2 * te_on) + self.p_aux
+            h_on = a0 + ti_on * (a1 + a2 * ti_on) + s * p_on
+            if off_ok:
+                p_off = b0 + te_off * (b1 + b2 * te_off) + self.p_aux
+                if h_on > s * p_off:
+                    return False, 0.0, te_off, 0.0
+        return True, ti_on, te_on, 0.0
+
+
+# ---------------------------------------------------------------------------------------------
+# equivalence factor
+
+
+class _SoeModel:
+    """Final SoE on the convex model for a constant s (vectorised, no plant).
+
+    ``final(s)`` is the bisection's fast path: only the traction steps depend on s, so it works on
+    those (compacted once) and adds the constant SoE change of the others; every elementwise
+    expression is the one ``decide_steps`` uses, so both paths take bitwise the same decisions.
+    """
+
+    def __init__(self, steps: PmpSteps, dt_s: np.ndarray, energy_j: float, soe0: float, engine_onoff: bool,
+                 battery_losses: bool) -> None:
+        self.st, self.dt, self.e = steps, np.asarray(dt_s, dtype=float), energy_j
+        self.soe0, self.onoff, self.losses = soe0, engine_onoff, battery_losses
+        self.calls = 0
+        tr = steps.traction
+        self._fixed = float(np.sum(self.dsoe(np.where(tr, 0.0, steps.p_brake)) * ~tr))
+        self._c = {name: getattr(steps, name)[tr] for name in
+                   ("n0", "d0", "b0", "b1", "b2", "a0", "a1", "a2", "t_dem", "te_lo", "te_hi", "p_off", "off_ok")}
+        self._c["h_off_p"] = np.where(self._c["off_ok"], self._c["p_off"], np.inf)
+        self._c["w"] = steps.ocv_v * self.dt[tr] / energy_j
+        self._k_ocv2 = steps.ocv_v * steps.ocv_v
+        self._4r = 4.0 * steps.r_ohm
+
+    def dsoe(self, p_batt: np.ndarray) -> np.ndarray:
+        """SoE decrease per step: OCV i dt / E_max."""
+        st = self.st
+        return st.ocv_v * _current(p_batt, st.ocv_v, st.r_ohm) * self.dt / self.e
+
+    def evaluate(self, s: float):
+        """(SoE_N, per-step SoE decrease, decisions) via ``decide_steps``."""
+        self.calls += 1
+        dec = decide_steps(self.st, s, self.onoff, self.losses)
+        d = self.dsoe(dec[4])
+        return self.soe0 - float(np.sum(d)), d, dec
+
+    def final(self, s: float) -> float:
+        """SoE_N at constant s (fast path, lossless; the battery-loss variant goes through ``evaluate``)."""
+        if self.losses:
+            return self.evaluate(s)[0]
+        self.calls += 1
+        c = self._c
+        te = np.minimum(np.maximum(_te_star(c["n0"], c["d0"], c["b1"], c["b2"], s), c["te_lo"]), c["te_hi"])
+        p = c["b0"] + te * (c["b1"] + c["b2"] * te) + self.st.p_aux_w
+        if self.onoff:
+            ti = c["t_dem"] - self.st.k_em * te
+            h_on = c["a0"] + ti * (c["a1"] + c["a2"] * ti) + s * p
+            with np.errstate(invalid="ignore"):
+                off = h_on > s * c["h_off_p"]  # NaN (s = 0, off infeasible) compares False: on
+            p = np.where(off, c["p_off"], p)
+        ocv = self.st.ocv_v
+        i = 2.0 * p / (ocv + np.sqrt(np.maximum(self._k_ocv2 - self._4r * p, 0.0)))
+        return self.soe0 - self._fixed - float(np.dot(i, c["w"]))
+
+
+def final_soe_vs_s(model: ConvexModel, demand, s_values, soe0: float = 0.5, engine_onoff: bool = True,
+                   vehicle: Vehicle | None = None, battery_losses: bool = False) -> np.ndarray:
+    """Final SoE on the convex model for each constant s (the paper's Fig. 5)."""
+    st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle)
+    sm = _SoeModel(st, demand.dt_s, model.energy_j, soe0, engine_onoff, battery_losses)
+    return np.array([sm.evaluate(float(s))[0] for s in np.atleast_1d(s_values)])
+
+
+def _bracket(sm: _SoeModel, target: float):
+    """(s_lo, f_lo, s_hi, f_hi) with SoE_N(s_lo) <= target <= SoE_N(s_hi), s in [0, S_MAX]."""
+    s_lo, s_hi = 1.0, 4.0
+    r_lo, r_hi = sm.evaluate(s_lo), sm.evaluate(s_hi)
+    while r_lo[0] > target:
+        if s_lo == 0.0:
+            raise InfeasibleError(
+                f"final SoE target {target:.6g} unreachable: the convex model reaches SoE_N in "
+                f"[{r_lo[0]:.6g}, {sm.evaluate(S_MAX)[0]:.6g}] for s in [0, {S_MAX:g}] (the target is below it: "
+                f"even free electric energy cannot discharge that far)")
+        s_hi, r_hi = s_lo, r_lo
+        s_lo = s_lo / 4.0 if s_lo > 1e-3 else 0.0
+        r_lo = sm.evaluate(s_lo)
+    while r_hi[0] < target:
+        if s_hi >= S_MAX:
+            raise InfeasibleError(
+                f"final SoE target {target:.6g} unreachable: the convex model reaches SoE_N in "
+                f"[{sm.evaluate(0.0)[0]:.6g}, {r_hi[0]:.6g}] for s in [0, {S_MAX:g}] (the target is above it: "
+                f"the engine cannot charge that much)")
+        s_lo, r_lo = s_hi, r_hi
+        s_hi = min(4.0 * s_hi, S_MAX)
+        r_hi = sm.evaluate(s_hi)
+    return s_lo, r_lo, s_hi, r_hi
+
+
+@dataclass
+class EquivalenceFactor:
+    s: float  # s* (continuous) or the midpoint of s1, s2
+    s1: float | None
+    s2: float | None
+    switching_step: int | None
+    switching_time_s: float | None
+    iterations: int
+
+
+def _switch(st: PmpSteps, sm: _SoeModel, r1, r2, target: float, time_s: np.ndarray, dt_s: np.ndarray):
+    """Controls of s1 before the switching step, s2 after, the switching step itself refined."""
+    d1, d2 = r1[1], r2[1]
+    n = d1.size
+    # F(m): steps < m at s1, >= m at s2; F(0) = SoE_N(s2) >= target >= F(N) = SoE_N(s1), nonincreasing
+    c1 = np.concatenate([[0.0], np.cumsum(d1)])
+    c2 = np.concatenate([[0.0], np.cumsum(d2)])
+    f = sm.soe0 - (c1 + (c2[-1] - c2))
+    below = np.nonzero(f[1:] < target)[0]
+    m = int(below[0]) if below.size else n - 1
+    need = sm.soe0 - target - c1[m] - (c2[-1] - c2[m + 1])  # SoE decrease that step m must make
+    span = d1[m] - d2[m]
+    theta = float(np.clip((f[m] - target) / span, 0.0, 1.0)) if span > 0 else 0.0
+    on1, ti1, te1, tb1, _ = r1[2]
+    on2, ti2, te2, tb2, _ = r2[2]
+    on = np.concatenate([on1[:m], on2[m:]])
+    ti = np.concatenate([ti1[:m], ti2[m:]])
+    te = np.concatenate([te1[:m], te2[m:]])
+    tb = np.concatenate([tb1[:m], tb2[m:]])
+    # within step m: the machine torque whose SoE change is `need` (engine on; the on-interval holds both
+    # decisions, see module docstring), by inverting i -> P_batt -> P_e -> T_e on the b-fit
+    ocv, r = st.ocv_v, st.r_ohm
+    i_need = need * sm.e / (ocv * dt_s[m])
+    p_e = ocv * i_need - r * i_need * i_need - st.p_aux_w
+    t_m, ok = _larger_root(st.b0[m], st.b1[m], st.b2[m], p_e)
+    lo_m, hi_m = min(te1[m], te2[m]), max(te1[m], te2[m])
+    te_m = float(np.clip(t_m, lo_m, hi_m)) if ok else (te1[m] if theta >= 0.5 else te2[m])
+    if st.traction[m]:
+        on[m] = on1[m] or on2[m] or bool(on[m])
+        te[m] = te_m
+        ti[m] = st.t_dem[m] - st.k_em * te_m if on[m] else 0.0
+        tb[m] = 0.0
+    t_s = float(time_s[m] + theta * dt_s[m])
+    return (on, ti, te, tb), m, t_s
+
+
+def solve_equivalence_factor(st: PmpSteps, sm: _SoeModel, target: float, time_s, dt_s):
+    """s* by bisection on the final SoE (checked bracket), with the switching time at a jump."""
+    s_lo, r_lo, s_hi, r_hi = _bracket(sm, target)
+    widest = (s_lo == 0.0, s_hi >= S_MAX)
+    found = None
+    for r in (r_lo, r_hi):
+        if abs(r[0] - target) <= SOE_TOL:
+            found = r
+    s_found = s_lo if found is r_lo else s_hi
+    while found is None:
+        mid = 0.5 * (s_lo + s_hi)
+        if not (s_lo < mid < s_hi) or s_hi - s_lo <= S_REL_TOL * s_hi:
+            break
+        r = sm.evaluate(mid)
+        if abs(r[0] - target) <= SOE_TOL:
+            found, s_found = r, mid
+        elif r[0] < target:
+            s_lo, r_lo = mid, r
+        else:
+            s_hi, r_hi = mid, r
+    if found is not None:
+        s_star = s_found
+        if (widest[0] and s_star <= S_REL_TOL) or (widest[1] and s_star >= S_MAX * (1 - S_REL_TOL)):
+            raise SolverError(f"equivalence factor converged to the edge of its bracket (s = {s_star:.6g}, "
+                              f"bracket [0, {S_MAX:g}]): no interior optimum")
+        on, ti, te, tb, _ = found[2]
+        return EquivalenceFactor(s_star, None, None, None, None, sm.calls), (on, ti, te, tb)
+    if (widest[0] and s_hi <= 1e-9) or (widest[1] and s_lo >= S_MAX * (1 - 1e-9)):
+        raise SolverError(f"equivalence factor ended on the edge of its bracket (s in [{s_lo:.6g}, {s_hi:.6g}], "
+                          f"bracket [0, {S_MAX:g}]): SoE_N jumps there from {r_lo[0]:.6g} to {r_hi[0]:.6g}")
+    controls, m, t_s = _switch(st, sm, r_lo, r_hi, target, np.asarray(time_s, float), np.asarray(dt_s, float))
+    return EquivalenceFactor(0.5 * (s_lo + s_hi), s_lo, s_hi, m, t_s, sm.calls), controls
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def solve_pmp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = True, model: ConvexModel | None = None,
+              soe_target: float | None = None, battery_losses: bool = False) -> StrategyResult:
+    """Offline analytical PMP over the whole demand (method "pmp").
+
+    The final SoE on the convex model meets ``soe_target`` (default: ``soe0``). ``cpu_s`` excludes the
+    model fit (``info["fit_s"]`` when it was done here).
+    """
+    fit_s = 0.0
+    if model is None:
+        t0 = time.perf_counter()
+        model = fit_convex_model(vehicle)
+        fit_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    target = float(soe0 if soe_target is None else soe_target)
+    lo, hi = vehicle.battery.soe_limits
+    for name, v in (("soe0", soe0), ("soe_target", target)):
+        if not (lo <= v <= hi):
+            raise UserError(f"{name} = {v} is outside the battery's soe_limits [{lo}, {hi}]")
+    st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle)
+    sm = _SoeModel(st, demand.dt_s, model.energy_j, float(soe0), engine_onoff, battery_losses)
+    ef, (on, ti, te, tb) = solve_equivalence_factor(st, sm, target, demand.time_s, demand.dt_s)
+    # SoE trajectory on the convex model for the returned controls
+    p = st.b0 + te * (st.b1 + st.b2 * te) + st.p_aux_w
+    soe = float(soe0) - np.cumsum(sm.dsoe(p))
+    cpu = time.perf_counter() - t0
+    soe_n = float(soe[-1]) if soe.size else float(soe0)
+    if abs(soe_n - target) > 1e-4:
+        raise SolverError(f"PMP final SoE on the convex model {soe_n:.6g} misses the target {target:.6g}")
+    unmet = int(np.count_nonzero(st.traction & ~st.on_ok))
+    info = {
+        "equivalence_factor": ef.s, "s1": ef.s1, "s2": ef.s2, "switching_step": ef.switching_step,
+        "switching_time_s": ef.switching_time_s, "iterations": ef.iterations,
+        "variant": "battery_losses" if battery_losses else "lossless",
+        "soe_final_model": soe_n, "soe_target": target,
+        "soe_min_model": float(min(soe0, soe.min())) if soe.size else float(soe0),
+        "soe_max_model": float(max(soe0, soe.max())) if soe.size else float(soe0),
+        "unmet_steps_model": unmet, "fit_s": fit_s,
+    }
+    controls = Controls.from_arrays(on, ti, te, tb)
+    return StrategyResult(method="pmp", controls=controls, cpu_s=cpu, engine_onoff=engine_onoff, info=info)
+
+
+__all__ = ["PmpSteps", "ScalarPmpRule", "battery_power_limits_w", "decide_steps", "engine_on_thresholds",
+           "eq28_machine_torque", "final_soe_vs_s", "pmp_decide", "prepare_steps", "solve_equivalence_factor",
+           "solve_pmp", "step_limits"]

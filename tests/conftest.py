@@ -1,0 +1,54 @@
+"""Test-wide setup. DDS stays inside this machine: the environment is set here, at import time,
+before any test can call rclpy.init().
+
+Single-process tests need no discovery at all (OFF); a test that starts other processes should
+pass them ``ros_subprocess_env()`` (LOCALHOST). CI (.ci/run) exports LOCALHOST and domain 42 before
+pytest starts; setdefault keeps what the caller chose.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "OFF")
+os.environ.setdefault("ROS_DOMAIN_ID", "42")
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+
+
+def ros_subprocess_env() -> dict[str, str]:
+    """The whole environment for a child process (the ROS wheels' bootstrap needs all of it),
+    with discovery widened from OFF to LOCALHOST so that the processes find each other."""
+    env = dict(os.environ)
+    if env.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "OFF") == "OFF":
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    pythonpath = env.get("PYTHONPATH", "")
+    if str(REPO) not in pythonpath.split(os.pathsep):
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), pythonpath) if p)
+    return env
+
+
+@pytest.fixture
+def shared_dir() -> Path:
+    """../shared (test data beside the repo); the test is skipped when it is absent."""
+    if not SHARED.is_dir():
+        pytest.skip(f"{SHARED} not present")
+    return SHARED
+
+
+@pytest.fixture
+def rclpy_context():
+    """An initialised rclpy Context of its own, shut down after the test (skips without ROS)."""
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.context import Context
+
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        yield context
+    finally:
+        if context.ok():
+            rclpy.shutdown(context=context)
