@@ -5,7 +5,7 @@ beforehand, the paper's PMP/CVX), the program over the steps k = 0..N-1 is
 
     min   sum_k dt_k (a0_k e_k + a1_k T_i,k + a2_k T_i,k^2)            fitted fuel energy (Eq. 25)
           - eps sum_k dt_k w_k (-T_b,k)                                 tiny reward for friction braking
-    s.t.  T_dem,k = k_em T_e,k + c_k T_i,k + T_b,k,   T_b,k <= 0         shaft balance (Eq. 6, PLANT.md)
+    s.t.  T_b,k = T_dem,k - k_em T_e,k - c_k T_i,k <= 0                shaft balance (Eq. 6, PLANT.md)
           0 <= T_i,k <= c_k T_max(w_eng,k)  (0 when T_dem,k < 0)        engine torque
           T_min(w_e,k) <= T_e,k <= T_max(w_e,k)                         machine torque (0 at w_e = 0 / overspeed)
           P_e,k >= b0_k + b1_k T_e,k + b2_k T_e,k^2                      relaxed machine power (Eq. 26)
@@ -23,8 +23,9 @@ the engine speed (w, or w_idle when slipping), electric ones at the shaft speed 
 convention); where the machine cannot give torque (w_e = 0, or above its max speed) T_e = 0 and
 P_e >= 0 (the plant's P_e(T = 0) = 0).
 
-Scaling (Clarabel reports numerical trouble in raw SI): torques in 100 N m, current in 100 A,
-power in 10 kW, SoE in percent, objective in MJ of fuel.
+Variables T_i, T_e, P_e, i, SoE (the paper's X plus P_e); P_batt = P_e + P_aux and the friction
+brake T_b are affine expressions of them. Scaling (Clarabel reports numerical trouble in raw SI):
+torques in 100 N m, current in 100 A, power in 10 kW, SoE in percent, objective in MJ of fuel.
 
 Relaxations and waste. Both relaxed inequalities are tight whenever battery energy has a positive
 price (s > 0): a slack would only throw away charge. When energy is in surplus (s = 0 locally:
@@ -35,18 +36,25 @@ W of friction-braking power, far below any positive s) breaks the tie in favour 
 which the plant can actually apply; the slacks are reported per step (``info``) so a remaining
 loose step is visible.
 
-Dual of the SoE dynamics -> equivalence factor. With the dynamics written as
-g_k = x_k+1 - x_k + alpha_k i_k = 0 (x = 100 SoE, scaled units) and y_k = cvxpy's dual value of
-g_k, raising SoE at step k by delta percent changes the optimal scaled cost by -y_k delta... the
-sign is fixed by test (finite difference on the target). The price of one joule of chemical
-battery energy (OCV i dt) in joules of fuel is
+Dual of the SoE dynamics -> equivalence factor. The dynamics are written (scaled, x = 100 SoE)
+as g_k = x_k+1 - (x_k - alpha_k i_k) = 0 with alpha_k = 100 OCV I_scale dt_k / E_max; cvxpy's dual
+y_k enters the Lagrangian as f + y_k g_k, so one SoE percent given to the battery for free after
+step k lowers the optimal (scaled) objective by y_k. One percent is E_max / 100 J of chemical
+energy (OCV i dt) and the objective unit is J_scale = 1e6 J of fuel, so the price of a joule of
+battery energy in joules of fuel is
 
-    s_out,k = y_k * J_scale / (E_max / 100)
+    s_out,k = y_k J_scale / (E_max / 100).
 
-(J_scale = 1e6 J the objective unit, E_max / 100 the joules in one SoE percent). The PMP
-Hamiltonian H = P_fuel + s P_batt neglects battery losses (OCV i ~ P_batt, PAPER.md Eq. 27), so
-its s is the same price and s_out is directly comparable with it: ``compare_equivalence_factor``.
-s_out is constant over the steps where the SoE window is not active; it jumps where it is.
+That is the costate of PMP in H = P_fuel + s OCV i (``solve_pmp(..., battery_losses=True)``); the
+paper's lossless H = P_fuel + s P_batt (OCV i ~ P_batt) has the same s up to the battery losses
+2 R i / OCV (measured 1-12 %, most for the Insight's 0.46 ohm pack). s_out is constant over the steps where the SoE window is inactive and
+jumps where it binds. Checked by tests against a finite difference of the optimum in the SoE
+target (dJ*/dSoE_N = s E_max) and against PMP (``compare_equivalence_factor``: the paper's
+s_in = s_out). In an energy surplus s_out is ~ the brake reward (energy is worth what braking it
+away earns).
+
+Timing (``info``): ``setup_s`` (step data, feasibility checks, cvxpy expressions), ``compile_s``
+(cvxpy's canonicalisation, ``problem.compilation_time``), ``solve_s`` (Clarabel's own time).
 """
 from __future__ import annotations
 
@@ -300,26 +308,38 @@ def split_controls(data: StepData, ti_nm: np.ndarray, te_nm: np.ndarray) -> Cont
 
 
 def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, model: ConvexModel | None = None,
-                 soe_target: float | None = None, brake_reward: float = BRAKE_REWARD) -> StrategyResult:
-    """Solve Eq. 29 for the given on/off (None: engine always on). Method "cvx".
+                 soe_target: float | None = None, brake_reward: float = BRAKE_REWARD,
+                 solver_options: dict | None = None) -> StrategyResult:
+    """Solve Eq. 29 for the given on/off (None: engine always on, the paper's case 1). Method "cvx".
 
-    Raises InfeasibleError (a step's torque or battery demand beyond the limits, SoE target out of
-    reach; checked before the solver) and SolverError (status other than ``optimal``).
-    ``info``: status, compile_s, solve_s, objective fuel (convex model), slacks, s_out (see module doc).
+    ``engine_on``: one bool per step (e.g. PMP's ``controls.engine_on``). ``soe_target`` defaults to
+    ``soe0``. ``solver_options`` go to Clarabel (e.g. ``{"max_iter": 50}``).
+    Raises UserError (bad arguments), InfeasibleError (a step's torque or battery demand beyond the
+    limits, SoE target out of reach: checked before the solver, the message names the step, time and
+    limit) and SolverError (any status other than ``optimal``, named).
+
+    ``cpu_s`` excludes the model fit (``info["fit_s"]`` when it was done here). ``info``: status,
+    timings (``setup_s`` numpy + cvxpy expression building, ``compile_s`` cvxpy canonicalisation,
+    ``solve_s`` Clarabel, ``wall_s``), fitted fuel of the solution (``objective_fuel_g``), model
+    SoE, slack summaries, ``s_out_*``; per-step arrays under ``info["per_step"]``.
     """
     import cvxpy as cp
 
+    fit_s = 0.0
+    if model is None:
+        t0 = time.perf_counter()
+        model = fit_convex_model(vehicle)
+        fit_s = time.perf_counter() - t0
     t_start = time.perf_counter()
     target = soe0 if soe_target is None else soe_target
     on, soe0, target = _validate(vehicle, demand, soe0, engine_on, target)
-    if model is None:
-        model = fit_convex_model(vehicle)
     soe_limits = tuple(float(v) for v in vehicle.battery.soe_limits)
     data = step_data(vehicle, demand, on, model)
     reach = check_feasibility(data, model, soe0, target, soe_limits)
     problem, v = build_problem(data, model, soe0, target, soe_limits, brake_reward)
+    setup_s = time.perf_counter() - t_start
     try:
-        problem.solve(solver=cp.CLARABEL)
+        problem.solve(solver=cp.CLARABEL, **(solver_options or {}))
     except cp.error.SolverError as exc:
         raise SolverError(f"convex program: Clarabel failed: {exc}") from exc
     status = problem.status
@@ -331,7 +351,7 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
     wall = time.perf_counter() - t_start
     stats = problem.solver_stats
     solve_s = float(stats.solve_time) if stats.solve_time is not None else float("nan")
-    compile_s = float(getattr(problem, "compilation_time", float("nan")) or float("nan"))
+    compile_s = float(getattr(problem, "compilation_time", None) or float("nan"))
 
     ti = v["ti"].value * T_SCALE_NM
     te = v["te"].value * T_SCALE_NM
@@ -345,49 +365,59 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
     fuel_w = data.a0 + data.a1 * ti + data.a2 * ti * ti
     fuel_g = float(np.sum(fuel_w * dt) / model.fuel_lhv_j_per_g)
     brake_j = float(np.sum(-np.minimum(controls.brake_torque_nm, 0.0) * data.shaft_speed_radps * dt))
+    per_step = {
+        "soe_model": soe[1:].tolist(),
+        "battery_current_a": i.tolist(),
+        "machine_power_w": pe.tolist(),
+        "s_out": s_out.tolist(),
+        **{k: slack.pop(k) for k in ("slack_machine_w", "slack_battery_w")},
+    }
     info = {
         "status": status,
         "solver": "CLARABEL",
         "engine_always_on": engine_on is None,
+        "fit_s": fit_s,
+        "setup_s": setup_s,
         "compile_s": compile_s,
         "solve_s": solve_s,
         "wall_s": wall,
         "iterations": int(stats.num_iters) if stats.num_iters is not None else None,
-        "objective_fuel_g": fuel_g,  # fitted fuel of the convex solution
+        "objective_fuel_g": fuel_g,
         "objective_fuel_l_per_100km": (fuel_g / vehicle.engine.fuel_density_g_per_l / (demand.distance_m / 1000.0)
                                        * 100.0 if demand.distance_m > 0 else float("nan")),
         "soe_target": target,
         "soe_final_model": float(soe[-1]),
-        "soe_model": soe[1:].tolist(),
+        "soe_min_model": float(np.min(soe)),
+        "soe_max_model": float(np.max(soe)),
         "soe_final_reachable": reach["soe_final_reachable"],
         "brake_reward": brake_reward,
         "friction_brake_energy_j": brake_j,
         **slack,
-        "s_out": s_out.tolist(),
         "s_out_median": float(np.median(s_out)),
         "s_out_min": float(np.min(s_out)),
         "s_out_max": float(np.max(s_out)),
-        "s_out_definition": "dual of the SoE dynamics in J of fuel per J of chemical battery energy (OCV i dt); "
-                            "comparable with PMP's s in H = P_fuel + s P_batt (losses neglected)",
+        "s_out_definition": "dual of the SoE dynamics, J of fuel per J of chemical battery energy (OCV i dt); "
+                            "PMP's s in H = P_fuel + s OCV i (= s P_batt when losses are neglected)",
+        "per_step": per_step,
     }
     return StrategyResult(method="cvx", controls=controls, cpu_s=time.perf_counter() - t_start,
                           engine_onoff=engine_on is not None, info=info)
 
 
 def relaxation_slacks(data: StepData, model: ConvexModel, te_nm, pe_w, i_a, tol_w: float = SLACK_TOLERANCE_W) -> dict:
-    """Per-step slack of both relaxed inequalities (W) and the steps where it exceeds ``tol_w``."""
+    """Slack of both relaxed inequalities per step (W), their maxima and the steps above ``tol_w``.
+
+    machine: P_e - (b0 + b1 T_e + b2 T_e^2); battery: OCV i - R i^2 - (P_e + P_aux). Both ~0 (solver
+    tolerance, ~1e-6 W) where the relaxation is tight.
+    """
     fit = data.b0 + data.b1 * te_nm + data.b2 * te_nm * te_nm
     slack_pe = pe_w - fit
     slack_batt = model.ocv_v * i_a - model.r_ohm * i_a * i_a - (pe_w + model.accessory_power_w)
     out = {"slack_tolerance_w": tol_w}
     for name, s in (("slack_machine_w", slack_pe), ("slack_battery_w", slack_batt)):
-        loose = np.flatnonzero(s > tol_w)
         out[name] = s.tolist()
         out[f"{name}_max"] = float(np.max(s))
-        out[f"{name}_loose_steps"] = loose.tolist()
-    total = slack_pe + slack_batt
-    out["slack_total_w_max"] = float(np.max(total))
-    out["slack_loose_steps"] = np.flatnonzero(total > tol_w).tolist()
+        out[f"{name}_loose_steps"] = np.flatnonzero(s > tol_w).tolist()
     return out
 
 

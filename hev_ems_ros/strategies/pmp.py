@@ -434,7 +434,8 @@ class _SoeModel:
         tr = steps.traction
         self._fixed = float(np.sum(self.dsoe(np.where(tr, 0.0, steps.p_brake)) * ~tr))
         self._c = {name: getattr(steps, name)[tr] for name in
-                   ("n0", "d0", "b0", "b1", "b2", "a0", "a1", "a2", "t_dem", "te_lo", "te_hi", "p_off", "off_ok")}
+                   ("n0", "d0", "b0", "b1", "b2", "a0", "a1", "a2", "t_dem", "te_lo", "te_hi", "p_off", "off_ok",
+                    "ti_max")}
         self._c["h_off_p"] = np.where(self._c["off_ok"], self._c["p_off"], np.inf)
         self._c["w"] = steps.ocv_v * self.dt[tr] / energy_j
         self._k_ocv2 = steps.ocv_v * steps.ocv_v
@@ -461,7 +462,7 @@ class _SoeModel:
         te = np.minimum(np.maximum(_te_star(c["n0"], c["d0"], c["b1"], c["b2"], s), c["te_lo"]), c["te_hi"])
         p = c["b0"] + te * (c["b1"] + c["b2"] * te) + self.st.p_aux_w
         if self.onoff:
-            ti = c["t_dem"] - self.st.k_em * te
+            ti = np.minimum(c["t_dem"] - self.st.k_em * te, c["ti_max"])
             h_on = c["a0"] + ti * (c["a1"] + c["a2"] * ti) + s * p
             with np.errstate(invalid="ignore"):
                 off = h_on > s * c["h_off_p"]  # NaN (s = 0, off infeasible) compares False: on
@@ -476,32 +477,36 @@ def final_soe_vs_s(model: ConvexModel, demand, s_values, soe0: float = 0.5, engi
     """Final SoE on the convex model for each constant s (the paper's Fig. 5)."""
     st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle)
     sm = _SoeModel(st, demand.dt_s, model.energy_j, soe0, engine_onoff, battery_losses)
-    return np.array([sm.evaluate(float(s))[0] for s in np.atleast_1d(s_values)])
+    return np.array([sm.final(float(s)) for s in np.atleast_1d(s_values)])
 
 
 def _bracket(sm: _SoeModel, target: float):
-    """(s_lo, f_lo, s_hi, f_hi) with SoE_N(s_lo) <= target <= SoE_N(s_hi), s in [0, S_MAX]."""
+    """(s_lo, SoE_N(s_lo), s_hi, SoE_N(s_hi)) with SoE_N(s_lo) < target < SoE_N(s_hi), s in [0, S_MAX].
+
+    Starts from [1, 4] and widens geometrically; raises InfeasibleError naming the reachable range
+    when even [0, S_MAX] does not bracket the target.
+    """
     s_lo, s_hi = 1.0, 4.0
-    r_lo, r_hi = sm.evaluate(s_lo), sm.evaluate(s_hi)
-    while r_lo[0] > target:
+    f_lo, f_hi = sm.final(s_lo), sm.final(s_hi)
+    while f_lo > target:
         if s_lo == 0.0:
             raise InfeasibleError(
                 f"final SoE target {target:.6g} unreachable: the convex model reaches SoE_N in "
-                f"[{r_lo[0]:.6g}, {sm.evaluate(S_MAX)[0]:.6g}] for s in [0, {S_MAX:g}] (the target is below it: "
-                f"even free electric energy cannot discharge that far)")
-        s_hi, r_hi = s_lo, r_lo
+                f"[{f_lo:.6g}, {sm.final(S_MAX):.6g}] for s in [0, {S_MAX:g}] (the target is below it: "
+                f"even free electric energy cannot discharge the battery that far)")
+        s_hi, f_hi = s_lo, f_lo
         s_lo = s_lo / 4.0 if s_lo > 1e-3 else 0.0
-        r_lo = sm.evaluate(s_lo)
-    while r_hi[0] < target:
+        f_lo = sm.final(s_lo)
+    while f_hi < target:
         if s_hi >= S_MAX:
             raise InfeasibleError(
                 f"final SoE target {target:.6g} unreachable: the convex model reaches SoE_N in "
-                f"[{sm.evaluate(0.0)[0]:.6g}, {r_hi[0]:.6g}] for s in [0, {S_MAX:g}] (the target is above it: "
-                f"the engine cannot charge that much)")
-        s_lo, r_lo = s_hi, r_hi
+                f"[{sm.final(0.0):.6g}, {f_hi:.6g}] for s in [0, {S_MAX:g}] (the target is above it: "
+                f"the engine cannot charge the battery that much)")
+        s_lo, f_lo = s_hi, f_hi
         s_hi = min(4.0 * s_hi, S_MAX)
-        r_hi = sm.evaluate(s_hi)
-    return s_lo, r_lo, s_hi, r_hi
+        f_hi = sm.final(s_hi)
+    return s_lo, f_lo, s_hi, f_hi
 
 
 @dataclass
@@ -551,35 +556,38 @@ def _switch(st: PmpSteps, sm: _SoeModel, r1, r2, target: float, time_s: np.ndarr
 
 
 def solve_equivalence_factor(st: PmpSteps, sm: _SoeModel, target: float, time_s, dt_s):
-    """s* by bisection on the final SoE (checked bracket), with the switching time at a jump."""
-    s_lo, r_lo, s_hi, r_hi = _bracket(sm, target)
-    widest = (s_lo == 0.0, s_hi >= S_MAX)
-    found = None
-    for r in (r_lo, r_hi):
-        if abs(r[0] - target) <= SOE_TOL:
-            found = r
-    s_found = s_lo if found is r_lo else s_hi
-    while found is None:
+    """s* by bisection on the final SoE (checked bracket), with the switching time at a jump.
+
+    Returns (EquivalenceFactor, (engine_on, T_i, T_e, T_brake)).
+    """
+    s_lo, f_lo, s_hi, f_hi = _bracket(sm, target)
+    outer_lo, outer_hi = s_lo == 0.0, s_hi >= S_MAX  # the bracket reached the edge of [0, S_MAX]
+    s_star = None
+    if abs(f_lo - target) <= SOE_TOL:
+        s_star = s_lo
+    elif abs(f_hi - target) <= SOE_TOL:
+        s_star = s_hi
+    while s_star is None:
         mid = 0.5 * (s_lo + s_hi)
         if not (s_lo < mid < s_hi) or s_hi - s_lo <= S_REL_TOL * s_hi:
             break
-        r = sm.evaluate(mid)
-        if abs(r[0] - target) <= SOE_TOL:
-            found, s_found = r, mid
-        elif r[0] < target:
-            s_lo, r_lo = mid, r
+        f_mid = sm.final(mid)
+        if abs(f_mid - target) <= SOE_TOL:
+            s_star = mid
+        elif f_mid < target:
+            s_lo, f_lo = mid, f_mid
         else:
-            s_hi, r_hi = mid, r
-    if found is not None:
-        s_star = s_found
-        if (widest[0] and s_star <= S_REL_TOL) or (widest[1] and s_star >= S_MAX * (1 - S_REL_TOL)):
+            s_hi, f_hi = mid, f_mid
+    if s_star is not None:
+        if (outer_lo and s_star <= 1e-9) or (outer_hi and s_star >= S_MAX * (1.0 - 1e-9)):
             raise SolverError(f"equivalence factor converged to the edge of its bracket (s = {s_star:.6g}, "
                               f"bracket [0, {S_MAX:g}]): no interior optimum")
-        on, ti, te, tb, _ = found[2]
+        on, ti, te, tb, _ = sm.evaluate(s_star)[2]
         return EquivalenceFactor(s_star, None, None, None, None, sm.calls), (on, ti, te, tb)
-    if (widest[0] and s_hi <= 1e-9) or (widest[1] and s_lo >= S_MAX * (1 - 1e-9)):
+    if (outer_lo and s_hi <= 1e-9) or (outer_hi and s_lo >= S_MAX * (1.0 - 1e-9)):
         raise SolverError(f"equivalence factor ended on the edge of its bracket (s in [{s_lo:.6g}, {s_hi:.6g}], "
-                          f"bracket [0, {S_MAX:g}]): SoE_N jumps there from {r_lo[0]:.6g} to {r_hi[0]:.6g}")
+                          f"bracket [0, {S_MAX:g}]): SoE_N jumps there from {f_lo:.6g} to {f_hi:.6g}")
+    r_lo, r_hi = sm.evaluate(s_lo), sm.evaluate(s_hi)
     controls, m, t_s = _switch(st, sm, r_lo, r_hi, target, np.asarray(time_s, float), np.asarray(dt_s, float))
     return EquivalenceFactor(0.5 * (s_lo + s_hi), s_lo, s_hi, m, t_s, sm.calls), controls
 
