@@ -115,6 +115,27 @@ class PlantResult:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+@dataclass
+class StepOutcome:
+    """``PlantResult`` of one step, in plain Python numbers (the same field names)."""
+
+    engine_on: bool
+    engine_coupled: bool
+    engine_speed_radps: float
+    engine_torque_nm: float
+    motor_torque_nm: float
+    brake_torque_nm: float
+    fuel_rate_gps: float
+    motor_power_w: float
+    battery_power_w: float
+    battery_current_a: float
+    soe_start: float
+    soe: float
+    unmet_torque_nm: float
+    demand_met: bool
+    flags: int
+
+
 # ---------------------------------------------------------------------------------------------
 # battery, vectorised (also used by DP)
 
@@ -226,7 +247,7 @@ class Plant:
         drives = coupled | slipping
         ti = np.where(drives, np.clip(ti_cmd, 0.0, t_max), 0.0)
         tol = torque_tolerance_nm(ti_cmd)
-        flags = np.where(on & (np.abs(ti - ti_cmd) > tol), ENGINE_TORQUE, 0) | np.where(gear_error, GEAR_ERROR, 0)
+        flags = np.where(np.abs(ti - ti_cmd) > tol, ENGINE_TORQUE, 0) | np.where(gear_error, GEAR_ERROR, 0)
         fuel = np.where(on, eng.fuel_rate_gps(w_eng, ti), 0.0)
         return ti, drives, np.where(on, w_eng, 0.0), fuel, flags
 
@@ -235,6 +256,33 @@ class Plant:
         w_e = m.speed_ratio_to_engine * w_dem
         over = w_e > m.max_speed_radps
         return w_e, np.where(over, 0.0, m.min_torque_nm(w_e)), np.where(over, 0.0, m.max_torque_nm(w_e))
+
+    def _battery_step(self, soe: float, dt: float, w_e: float, te: float, te_min: float, te_max: float,
+                      p_e: float) -> tuple[float, float, float, float, float, int]:
+        """Rule 3 for one step: (machine torque, P_e, P_batt, current, next SoE, flags)."""
+        pack = self._pack
+        p_aux = self.vehicle.accessory_power_w
+        flags = 0
+        p_lo, p_hi, soe_lo_binds, soe_hi_binds = pack.power_bounds(soe, dt)
+        pb = p_e + p_aux
+        if pb > p_hi or pb < p_lo:
+            pe_scalar = self.vehicle.machine.electric_power_w_scalar
+            discharging = pb > p_hi
+            target = p_hi if discharging else p_lo
+            flags |= SOE_LIMIT if (soe_hi_binds if discharging else soe_lo_binds) else BATTERY_LIMIT
+            if w_e <= 0.0:
+                pass  # P_e = 0 whatever the torque: keep the command (only the accessories can give)
+            elif discharging:
+                te = _solve_torque(pe_scalar, w_e, target - p_aux, te_min, te)
+            else:
+                te = _solve_torque(pe_scalar, w_e, target - p_aux, te, te_max, keep_below=False)
+            p_e = pe_scalar(w_e, te)
+            pb = p_e + p_aux
+            if pb > p_hi + 1e-9 or pb < p_lo - 1e-9:
+                flags |= AUX_SHED
+                pb = min(max(pb, p_lo), p_hi)
+        i, soe = pack.step(soe, pb, dt)
+        return te, p_e, pb, i, soe, flags
 
     def simulate(self, demand, controls: Controls, soe0: float, start: int = 0) -> PlantResult:
         """Apply ``controls`` to steps ``start .. start+len(controls)-1`` of ``demand`` from SoE ``soe0``."""
@@ -258,40 +306,19 @@ class Plant:
         te = np.clip(te_cmd, te_min, te_max)
         flags = flags | np.where(np.abs(te - te_cmd) > torque_tolerance_nm(te_cmd), MOTOR_TORQUE, 0)
         p_e = veh.machine.electric_power_w(w_e, te)
-        p_aux = veh.accessory_power_w
 
         # -- stage 3: battery, sequential in SoE (scalar Python: ~10x faster than numpy per step) ----
         soe_start = np.empty(n)
         soe_end = np.empty(n)
         current = np.empty(n)
-        p_batt = p_e + p_aux
-        pack = self._pack
-        pe_scalar = veh.machine.electric_power_w_scalar
+        p_batt = np.empty(n)
         soe = float(soe0)
         flags = flags.astype(np.int64)
         for k in range(n):
             soe_start[k] = soe
-            p_lo, p_hi, soe_lo_binds, soe_hi_binds = pack.power_bounds(soe, float(dt[k]))
-            pb = float(p_batt[k])
-            if pb > p_hi or pb < p_lo:
-                discharging = pb > p_hi
-                target = p_hi if discharging else p_lo
-                flags[k] |= SOE_LIMIT if (soe_hi_binds if discharging else soe_lo_binds) else BATTERY_LIMIT
-                if w_e[k] <= 0.0:
-                    pass  # P_e = 0 whatever the torque: keep the command (only the accessories can give)
-                elif discharging:
-                    te[k] = _solve_torque(pe_scalar, float(w_e[k]), target - p_aux, float(te_min[k]), float(te[k]))
-                else:
-                    te[k] = _solve_torque(pe_scalar, float(w_e[k]), target - p_aux, float(te[k]), float(te_max[k]),
-                                          keep_below=False)
-                p_e[k] = pe_scalar(float(w_e[k]), float(te[k]))
-                pb = p_e[k] + p_aux
-                if pb > p_hi + 1e-9 or pb < p_lo - 1e-9:
-                    flags[k] |= AUX_SHED
-                    pb = min(max(pb, p_lo), p_hi)
-                p_batt[k] = pb
-            i, soe = pack.step(soe, pb, float(dt[k]))
-            current[k] = i
+            te[k], p_e[k], p_batt[k], current[k], soe, f = self._battery_step(
+                soe, float(dt[k]), float(w_e[k]), float(te[k]), float(te_min[k]), float(te_max[k]), float(p_e[k]))
+            flags[k] |= f
             soe_end[k] = soe
 
         # -- stage 4: shaft balance ------------------------------------------------------------------
@@ -312,7 +339,59 @@ class Plant:
         )
 
     def step(self, demand, k: int, soe: float, engine_on: bool, engine_torque_nm: float,
-             motor_torque_nm: float, brake_torque_nm: float = 0.0) -> PlantResult:
-        """One step ``k`` of ``demand`` from ``soe``: the same rules as ``simulate`` (length-1 result)."""
-        controls = Controls.from_arrays([engine_on], [engine_torque_nm], [motor_torque_nm], [brake_torque_nm])
-        return self.simulate(demand, controls, soe, start=k)
+             motor_torque_nm: float, brake_torque_nm: float = 0.0) -> StepOutcome:
+        """One step ``k`` of ``demand`` from ``soe``, in plain floats (~10x faster than ``simulate``).
+
+        The same rules as ``simulate``, written for one step without numpy for the closed loop; a
+        test pins the two together on random commands.
+        """
+        return self.step_values(float(demand.shaft_speed_radps[k]), float(demand.shaft_torque_nm[k]),
+                                int(demand.gear[k]), float(demand.dt_s[k]), soe, engine_on, engine_torque_nm,
+                                motor_torque_nm, brake_torque_nm)
+
+    def step_values(self, w_dem: float, t_dem: float, gear: int, dt: float, soe: float, engine_on: bool,
+                    engine_torque_nm: float, motor_torque_nm: float, brake_torque_nm: float = 0.0) -> StepOutcome:
+        """``step`` from the demand values themselves (shaft speed and torque, gear, step length)."""
+        veh = self.vehicle
+        eng, mach = veh.engine, veh.machine
+        lo, hi = veh.battery.soe_limits
+        if not (lo - 1e-9 <= soe <= hi + 1e-9):
+            raise UserError(f"SoE {soe} outside the battery's soe_limits [{lo}, {hi}]")
+        on = bool(engine_on)
+        ti_cmd, te_cmd, tb_cmd = float(engine_torque_nm), float(motor_torque_nm), float(brake_torque_nm)
+        # rule 1: engine
+        w_idle, w_max = eng.idle_speed_radps, eng.max_speed_radps
+        coupled = on and w_idle <= w_dem <= w_max
+        drives = coupled or (on and 0.0 < w_dem < w_idle and gear > 0)
+        w_eng = w_dem if coupled else w_idle
+        ti = min(max(ti_cmd, 0.0), eng.max_torque.scalar(w_eng)) if drives else 0.0
+        flags = ENGINE_TORQUE if abs(ti - ti_cmd) > 1e-6 * max(1.0, abs(ti_cmd)) else 0
+        if on and w_dem > w_max:
+            flags |= GEAR_ERROR
+        fuel = eng.fuel_map.scalar(w_eng, ti) if on else 0.0
+        # rule 2: machine
+        w_e = mach.speed_ratio_to_engine * w_dem
+        if w_e > mach.max_speed_radps:
+            te_min = te_max = 0.0
+        else:
+            te_min, te_max = mach.min_torque.scalar(w_e), mach.max_torque.scalar(w_e)
+        te = min(max(te_cmd, te_min), te_max)
+        if abs(te - te_cmd) > 1e-6 * max(1.0, abs(te_cmd)):
+            flags |= MOTOR_TORQUE
+        p_e = mach.electric_power_w_scalar(w_e, te)
+        # rule 3: battery
+        te, p_e, p_batt, current, soe_next, f = self._battery_step(soe, dt, w_e, te, te_min, te_max, p_e)
+        flags |= f
+        # rule 4: shaft balance
+        tb = min(tb_cmd, 0.0)
+        tol = 1e-6 * max(1.0, abs(t_dem))
+        resid = t_dem - (mach.speed_ratio_to_engine * te + (ti if drives else 0.0) + tb)
+        unmet = 0.0
+        if resid < -tol:
+            tb += resid
+            flags |= BRAKE_ADDED
+        elif resid > tol:
+            unmet = resid
+            flags |= UNMET_DEMAND
+        return StepOutcome(on, drives, w_eng if on else 0.0, ti, te, tb, fuel, p_e, p_batt, current, soe, soe_next,
+                           unmet, unmet == 0.0, flags)

@@ -475,10 +475,9 @@ def test_step_equals_simulate():
     for k in range(len(c)):
         one = plant.step(dem, k, soe, bool(c.engine_on[k]), float(c.engine_torque_nm[k]), float(c.motor_torque_nm[k]),
                          float(c.brake_torque_nm[k]))
-        assert len(one) == 1
         for name, arr in full.as_dict().items():
-            assert getattr(one, name)[0] == arr[k], (k, name)
-        soe = float(one.soe[0])
+            assert getattr(one, name) == pytest.approx(arr[k], rel=1e-12, abs=1e-12), (k, name)
+        soe = one.soe
     assert np.any(full.flags != 0) and np.any(full.flags == 0)  # the case exercises both
 
 
@@ -615,3 +614,26 @@ battery: {table: bat.csv, modules_in_series: 10, capacity_ah: 2.0, module_voltag
           soe_limits: [0.3, 0.7]}
 """)
     return d / "tiny.yaml"
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), soe0=st.floats(0.3, 0.7))
+def test_scalar_step_equals_vectorised_simulate(seed, soe0):
+    """``Plant.step`` (plain floats) and ``Plant.simulate`` (numpy) are one rule in two implementations."""
+    veh = make_vehicle(aux_w=150.0)
+    plant = Plant(veh)
+    rng = np.random.default_rng(seed)
+    n = 12
+    w = rng.choice([0.0, 30.0, 90.0, 150.0, 260.0, 500.0], n)
+    gear = np.where(rng.random(n) < 0.2, 0, 1)
+    dem = demand(w, rng.uniform(-120.0, 160.0, n), gear, rng.uniform(0.5, 2.0, n))
+    c = Controls.from_arrays(rng.random(n) < 0.6, rng.uniform(-10.0, 130.0, n), rng.uniform(-80.0, 80.0, n),
+                             rng.uniform(-30.0, 5.0, n))
+    full = plant.simulate(dem, c, soe0)
+    soe = soe0
+    for k in range(n):
+        one = plant.step(dem, k, soe, bool(c.engine_on[k]), float(c.engine_torque_nm[k]),
+                         float(c.motor_torque_nm[k]), float(c.brake_torque_nm[k]))
+        for name, arr in full.as_dict().items():
+            assert getattr(one, name) == pytest.approx(arr[k], rel=1e-9, abs=1e-9), (k, name)
+        soe = one.soe

@@ -59,6 +59,7 @@ Timing (``info``): ``setup_s`` (step data, feasibility checks, cvxpy expressions
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -208,7 +209,7 @@ def check_feasibility(data: StepData, model: ConvexModel, soe0: float, soe_targe
         raise InfeasibleError(
             f"SoE target {soe_target:g} unreachable: at least {x_lo:.4f} at the end of the cycle even at the "
             f"discharge current limit ({i_hi:.1f} A)")
-    return {"soe_final_reachable": [x_lo, x_hi]}
+    return {"soe_final_reachable": [float(x_lo), float(x_hi)]}
 
 
 def _validate(vehicle: Vehicle, demand, soe0, engine_on, soe_target) -> tuple[np.ndarray, float, float]:
@@ -339,7 +340,9 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
     problem, v = build_problem(data, model, soe0, target, soe_limits, brake_reward)
     setup_s = time.perf_counter() - t_start
     try:
-        problem.solve(solver=cp.CLARABEL, **(solver_options or {}))
+        with warnings.catch_warnings():  # cvxpy warns on inaccurate solutions: we raise SolverError instead
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(solver=cp.CLARABEL, **(solver_options or {}))
     except cp.error.SolverError as exc:
         raise SolverError(f"convex program: Clarabel failed: {exc}") from exc
     status = problem.status

@@ -80,6 +80,7 @@ class PmpSteps:
     """Everything about the steps that does not depend on s (computed once per solve)."""
 
     k_em: float
+    w: np.ndarray  # shaft speed
     t_dem: np.ndarray
     a0: np.ndarray  # fuel coefficients at the engine's speed; a0 is the idle a0 where the engine cannot drive
     a1: np.ndarray
@@ -197,7 +198,7 @@ def prepare_steps(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear,
     te_brake = np.minimum(np.maximum(te_full, e_lo), 0.0)
     te_brake = np.where(standstill, 0.0, te_brake)
     pa = model.accessory_power_w
-    return PmpSteps(k_em=k, t_dem=t, a0=a0, a1=a1, a2=a2, b0=b0, b1=b1, b2=b2, standstill=standstill,
+    return PmpSteps(k_em=k, w=w, t_dem=t, a0=a0, a1=a1, a2=a2, b0=b0, b1=b1, b2=b2, standstill=standstill,
                     braking=braking, traction=traction, te_lo=lo, te_hi=hi, on_ok=on_ok, te_off=te_off,
                     off_ok=off_ok, te_brake=te_brake, ti_max=ti_max,
                     n0=2.0 * k * a2 * t + k * a1, d0=k * k * a2,
@@ -595,12 +596,51 @@ def solve_equivalence_factor(st: PmpSteps, sm: _SoeModel, target: float, time_s,
 # ---------------------------------------------------------------------------------------------
 
 
+PLANT_WINDOW_MARGIN = 0.01  # relative margin kept from the plant's battery power limits (second pass)
+
+
+def _plant_battery_window(vehicle: Vehicle, model: ConvexModel, st: PmpSteps, te: np.ndarray, soe_start: np.ndarray):
+    """Where the plant's battery (SoE-dependent R, OCV; the true machine map) cannot take the commanded
+    machine torque along the convex model's SoE trajectory: (violated steps, tightened window per step).
+
+    The window is the frozen one intersected with the plant's power limits at the step's model SoE,
+    less a ``PLANT_WINDOW_MARGIN`` and less the fit error of P_e at the commanded torque.
+    """
+    p_fit = st.b0 + te * (st.b1 + st.b2 * te)
+    p_true = vehicle.machine.electric_power_w(st.k_em * st.w, te)
+    p_lo_pl, p_hi_pl = vehicle.battery.power_limits_w(soe_start)
+    pb = p_true + st.p_aux_w
+    tol = 1e-6 * np.maximum(1.0, np.abs(pb))
+    moving = st.w > 0.0
+    violated = moving & ((pb > p_hi_pl + tol) | (pb < p_lo_pl - tol))
+    err = p_true - p_fit
+    f_lo, f_hi = battery_power_limits_w(model)
+    hi = np.minimum(f_hi, p_hi_pl * (1.0 - PLANT_WINDOW_MARGIN) - np.maximum(err, 0.0))
+    lo = np.maximum(f_lo, p_lo_pl * (1.0 - PLANT_WINDOW_MARGIN) - np.minimum(err, 0.0))
+    hi = np.maximum(hi, st.p_aux_w)  # never below what the accessories need at T_e = 0
+    lo = np.minimum(lo, 0.0)
+    return violated, (lo, hi)
+
+
+def _soe_trajectory(st: PmpSteps, sm: _SoeModel, te: np.ndarray, soe0: float) -> np.ndarray:
+    """SoE at the START of each step and at the end of the last on the convex model (N + 1 values)."""
+    p = st.b0 + te * (st.b1 + st.b2 * te) + st.p_aux_w
+    return np.concatenate([[soe0], soe0 - np.cumsum(sm.dsoe(p))])
+
+
 def solve_pmp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = True, model: ConvexModel | None = None,
-              soe_target: float | None = None, battery_losses: bool = False) -> StrategyResult:
+              soe_target: float | None = None, battery_losses: bool = False,
+              respect_plant_battery: bool = True) -> StrategyResult:
     """Offline analytical PMP over the whole demand (method "pmp").
 
     The final SoE on the convex model meets ``soe_target`` (default: ``soe0``). ``cpu_s`` excludes the
     model fit (``info["fit_s"]`` when it was done here).
+
+    ``respect_plant_battery``: the frozen battery's power window is wider than the plant's where the
+    plant's R(SoE) or OCV(SoE) is less favourable (or the b-fit underestimates P_e): a split at the
+    frozen limit is then saturated by the plant (unmet demand). When the solution does that anywhere
+    along its convex-model SoE trajectory, it is solved once more with the window tightened there
+    (``_plant_battery_window``); ``info["battery_window"]`` says which window was used.
     """
     fit_s = 0.0
     if model is None:
@@ -613,25 +653,37 @@ def solve_pmp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = 
     for name, v in (("soe0", soe0), ("soe_target", target)):
         if not (lo <= v <= hi):
             raise UserError(f"{name} = {v} is outside the battery's soe_limits [{lo}, {hi}]")
+    soe0 = float(soe0)
+    window = "frozen"
     st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle)
-    sm = _SoeModel(st, demand.dt_s, model.energy_j, float(soe0), engine_onoff, battery_losses)
+    sm = _SoeModel(st, demand.dt_s, model.energy_j, soe0, engine_onoff, battery_losses)
     ef, (on, ti, te, tb) = solve_equivalence_factor(st, sm, target, demand.time_s, demand.dt_s)
-    # SoE trajectory on the convex model for the returned controls
-    p = st.b0 + te * (st.b1 + st.b2 * te) + st.p_aux_w
-    soe = float(soe0) - np.cumsum(sm.dsoe(p))
+    soe = _soe_trajectory(st, sm, te, soe0)
+    iterations = ef.iterations
+    violated = np.zeros(te.shape, bool)
+    if respect_plant_battery:
+        violated, bw = _plant_battery_window(vehicle, model, st, te, soe[:-1])
+        if violated.any():
+            window = "frozen + plant (2 passes)"
+            st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle, bw)
+            sm = _SoeModel(st, demand.dt_s, model.energy_j, soe0, engine_onoff, battery_losses)
+            ef, (on, ti, te, tb) = solve_equivalence_factor(st, sm, target, demand.time_s, demand.dt_s)
+            soe = _soe_trajectory(st, sm, te, soe0)
+            iterations += ef.iterations
+            violated = _plant_battery_window(vehicle, model, st, te, soe[:-1])[0]
     cpu = time.perf_counter() - t0
-    soe_n = float(soe[-1]) if soe.size else float(soe0)
+    soe_n = float(soe[-1])
     if abs(soe_n - target) > 1e-4:
         raise SolverError(f"PMP final SoE on the convex model {soe_n:.6g} misses the target {target:.6g}")
-    unmet = int(np.count_nonzero(st.traction & ~st.on_ok))
     info = {
         "equivalence_factor": ef.s, "s1": ef.s1, "s2": ef.s2, "switching_step": ef.switching_step,
-        "switching_time_s": ef.switching_time_s, "iterations": ef.iterations,
+        "switching_time_s": ef.switching_time_s, "iterations": iterations,
         "variant": "battery_losses" if battery_losses else "lossless",
         "soe_final_model": soe_n, "soe_target": target,
-        "soe_min_model": float(min(soe0, soe.min())) if soe.size else float(soe0),
-        "soe_max_model": float(max(soe0, soe.max())) if soe.size else float(soe0),
-        "unmet_steps_model": unmet, "fit_s": fit_s,
+        "soe_min_model": float(soe.min()), "soe_max_model": float(soe.max()),
+        "unmet_steps_model": int(np.count_nonzero(st.traction & ~st.on_ok)),
+        "battery_window": window, "plant_battery_limit_steps": int(np.count_nonzero(violated)),
+        "fit_s": fit_s,
     }
     controls = Controls.from_arrays(on, ti, te, tb)
     return StrategyResult(method="pmp", controls=controls, cpu_s=cpu, engine_onoff=engine_onoff, info=info)

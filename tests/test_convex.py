@@ -1,0 +1,218 @@
+"""The convex program (PAPER.md Eq. 29): status, tight relaxations, SoE target, balanced controls,
+plant vs convex objective, the dual as equivalence factor, infeasibility and solver errors."""
+from __future__ import annotations
+
+import importlib.util
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hev_ems_ros.convex_model import fit_convex_model
+from hev_ems_ros.cycles import compute_demand, load_cycle
+from hev_ems_ros.errors import InfeasibleError, SolverError, UserError
+from hev_ems_ros.evaluate import evaluate
+from hev_ems_ros.plant import torque_tolerance_nm
+from hev_ems_ros.strategies.convex import (SLACK_TOLERANCE_W, compare_equivalence_factor, solve_convex,
+                                           step_data)
+from hev_ems_ros.vehicle import load_vehicle
+
+INSIGHT = Path(__file__).parents[1] / ".." / "shared" / "vehicles" / "vehicle_insight.yaml"
+needs_insight = pytest.mark.skipif(not INSIGHT.is_file(), reason="shared Insight data not present")
+HAVE_PMP = importlib.util.find_spec("hev_ems_ros.strategies.pmp") is not None
+
+
+@pytest.fixture(scope="module")
+def insight():
+    if not INSIGHT.is_file():
+        pytest.skip("shared Insight data not present")
+    vehicle = load_vehicle(INSIGHT)
+    demand = compute_demand(load_cycle("nedc"), vehicle)
+    return vehicle, demand, fit_convex_model(vehicle)
+
+
+def simple_onoff(demand, threshold_w: float = 3000.0) -> np.ndarray:
+    """A fixed on/off sequence (engine on above a shaft power), feasible on NEDC for the Insight."""
+    return demand.shaft_torque_nm * demand.shaft_speed_radps > threshold_w
+
+
+@pytest.fixture(scope="module")
+def solutions(insight):
+    vehicle, demand, model = insight
+    return {case: solve_convex(vehicle, demand, 0.5, None if case == "always" else simple_onoff(demand), model)
+            for case in ("always", "onoff")}
+
+
+CASES = ("always", "onoff")
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_nedc_optimal_tight_and_on_target(solutions, case):
+    res = solutions[case]
+    info = res.info
+    assert res.method == "cvx" and res.engine_onoff == (case == "onoff")
+    assert info["status"] == "optimal"
+    assert info["soe_final_model"] == pytest.approx(0.5, abs=1e-7)
+    assert info["slack_machine_w_max"] < SLACK_TOLERANCE_W and info["slack_battery_w_max"] < SLACK_TOLERANCE_W
+    assert info["slack_machine_w_loose_steps"] == [] and info["slack_battery_w_loose_steps"] == []
+    assert min(info["per_step"]["slack_machine_w"]) > -1e-3  # feasible up to solver tolerance
+    assert info["s_out_min"] > 0.5
+    # the SoE window is not active on NEDC from 0.5: one equivalence factor for the whole cycle
+    assert info["s_out_max"] - info["s_out_min"] < 1e-6 * info["s_out_median"]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_controls_balance_and_respect_limits(insight, solutions, case):
+    vehicle, demand, model = insight
+    c = solutions[case].controls
+    on = np.ones(demand.steps, bool) if case == "always" else simple_onoff(demand)
+    data = step_data(vehicle, demand, on, model)
+    assert np.array_equal(c.engine_on, on)
+    resid = demand.shaft_torque_nm - (data.k_em * c.motor_torque_nm + np.where(data.drives, c.engine_torque_nm, 0.0)
+                                      + c.brake_torque_nm)
+    assert np.all(np.abs(resid) <= torque_tolerance_nm(demand.shaft_torque_nm))
+    assert np.all(c.brake_torque_nm <= 0.0)
+    assert np.all((c.engine_torque_nm >= 0.0) & (c.engine_torque_nm <= data.engine_torque_max_nm))
+    assert np.all(c.motor_torque_nm >= data.machine_torque_min_nm)
+    assert np.all(c.motor_torque_nm <= data.machine_torque_max_nm)
+    assert np.all(c.engine_torque_nm[demand.shaft_torque_nm < 0] == 0.0)  # PLANT.md: no engine torque while braking
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_plant_fuel_close_to_convex_objective(insight, solutions, case):
+    vehicle, demand, _ = insight
+    res = solutions[case]
+    score, plant = evaluate(vehicle, demand, res.controls, 0.5)
+    assert score.feasible and score.saturated_time_s == 0.0
+    assert not np.any(plant.flags)  # no saturation, no brake added: the split is applied as commanded
+    assert score.fuel_g == pytest.approx(res.info["objective_fuel_g"], rel=0.03)
+    assert score.soe_final == pytest.approx(0.5, abs=0.01)  # frozen battery vs the plant's
+
+
+def test_other_target_and_fixed_initial_soe(insight):
+    vehicle, demand, model = insight
+    res = solve_convex(vehicle, demand, 0.45, None, model, soe_target=0.55)
+    assert res.info["soe_final_model"] == pytest.approx(0.55, abs=1e-7)
+    soe = np.array(res.info["per_step"]["soe_model"])
+    i = np.array(res.info["per_step"]["battery_current_a"])
+    # the model SoE follows Eq. 9 with the frozen OCV from 0.45
+    expect = 0.45 - np.cumsum(model.ocv_v * i * demand.dt_s / model.energy_j)
+    assert np.allclose(soe, expect, atol=1e-7)
+
+
+def test_s_out_is_the_price_of_charge(insight, solutions):
+    """dJ*/dSoE_N = s E_max: a finite difference of the optimum in the target gives s_out."""
+    vehicle, demand, model = insight
+    h = 0.004
+    up = solve_convex(vehicle, demand, 0.5, None, model, soe_target=0.5 + h).info["objective_fuel_g"]
+    down = solve_convex(vehicle, demand, 0.5, None, model, soe_target=0.5 - h).info["objective_fuel_g"]
+    s_fd = (up - down) * model.fuel_lhv_j_per_g / (2 * h * model.energy_j)
+    assert solutions["always"].info["s_out_median"] == pytest.approx(s_fd, rel=2e-3)
+
+
+def test_soe_window_makes_s_out_jump(insight):
+    vehicle, demand, model = insight
+    hi = vehicle.battery.soe_limits[1]
+    res = solve_convex(vehicle, demand, hi - 0.01, None, model)
+    assert res.info["status"] == "optimal"
+    assert res.info["soe_max_model"] <= hi + 1e-7
+    assert res.info["soe_max_model"] > hi - 1e-4  # the window binds ...
+    assert res.info["s_out_max"] - res.info["s_out_min"] > 0.05  # ... and the costate jumps there
+    assert res.info["slack_machine_w_loose_steps"] == [] and res.info["slack_battery_w_loose_steps"] == []
+
+
+def test_energy_surplus_brake_reward_keeps_relaxation_tight(insight):
+    """Only braking and coasting: energy must be thrown away. Without the brake reward the solver
+    wastes it in the relaxations (reported as loose steps); with it the friction brake takes it."""
+    vehicle, demand, model = insight
+    braking_only = replace(demand, shaft_torque_nm=np.minimum(demand.shaft_torque_nm, 0.0))
+    tight = solve_convex(vehicle, braking_only, 0.5, None, model)
+    assert tight.info["slack_machine_w_loose_steps"] == [] and tight.info["slack_battery_w_loose_steps"] == []
+    assert tight.info["s_out_median"] < 0.01  # surplus: charge is worth (about) the reward only
+    loose = solve_convex(vehicle, braking_only, 0.5, None, model, brake_reward=0.0)
+    assert loose.info["slack_machine_w_max"] + loose.info["slack_battery_w_max"] > SLACK_TOLERANCE_W
+    assert tight.info["friction_brake_energy_j"] > loose.info["friction_brake_energy_j"]
+
+
+# -- infeasible and failing problems --------------------------------------------------------------
+
+
+def test_torque_beyond_both_machines_names_the_step(insight):
+    vehicle, demand, model = insight
+    data = step_data(vehicle, demand, np.zeros(demand.steps, bool), model)
+    k = int(np.argmax(demand.shaft_torque_nm > data.k_em * data.machine_torque_max_nm + 1e-6))
+    with pytest.raises(InfeasibleError, match=rf"step {k} \(t = {demand.time_s[k]:g} s\).*engine off"):
+        solve_convex(vehicle, demand, 0.5, np.zeros(demand.steps, bool), model)
+
+
+def test_battery_power_limit_names_the_step(insight):
+    vehicle, demand, model = insight
+    on = demand.shaft_torque_nm * demand.shaft_speed_radps > 3000.0
+    weak = replace(model, i_max_a=10.0)
+    with pytest.raises(InfeasibleError, match=r"step \d+ \(t = .* s\): needs at least .* discharge limit"):
+        solve_convex(vehicle, demand, 0.5, on, weak)
+
+
+def test_soe_target_reachability_is_exact(insight):
+    vehicle, demand, model = insight
+    on = simple_onoff(demand)
+    reach_hi = solve_convex(vehicle, demand, 0.5, on, model).info["soe_final_reachable"][1]
+    assert reach_hi < vehicle.battery.soe_limits[1]
+    with pytest.raises(InfeasibleError, match="unreachable"):
+        solve_convex(vehicle, demand, 0.5, on, model, soe_target=reach_hi + 1e-3)
+    ok = solve_convex(vehicle, demand, 0.5, on, model, soe_target=reach_hi - 2e-3)
+    assert ok.info["status"] == "optimal"
+    assert ok.info["soe_final_model"] == pytest.approx(reach_hi - 2e-3, abs=1e-7)
+
+
+def test_battery_empty_from_the_start(insight):
+    vehicle, demand, model = insight
+    lo = vehicle.battery.soe_limits[0]
+    with pytest.raises(InfeasibleError, match="falls below its minimum"):
+        solve_convex(vehicle, demand, lo, simple_onoff(demand), model)
+
+
+def test_solver_status_other_than_optimal_raises(insight):
+    vehicle, demand, model = insight
+    with pytest.raises(SolverError, match="status"):
+        solve_convex(vehicle, demand, 0.5, None, model, solver_options={"max_iter": 3})
+
+
+def test_bad_arguments(insight):
+    vehicle, demand, model = insight
+    with pytest.raises(UserError, match="one entry per step"):
+        solve_convex(vehicle, demand, 0.5, np.ones(3, bool), model)
+    with pytest.raises(UserError, match="soe0"):
+        solve_convex(vehicle, demand, 0.95, None, model)
+
+
+def test_default_vehicle_and_compile_time():
+    """The built-in vehicle on WLTC; compile + setup stay far from a per-step Python loop's seconds."""
+    vehicle = load_vehicle()
+    demand = compute_demand(load_cycle("wltc_class3b"), vehicle)
+    res = solve_convex(vehicle, demand)
+    assert res.info["status"] == "optimal"
+    assert res.info["soe_final_model"] == pytest.approx(0.5, abs=1e-7)
+    assert res.info["setup_s"] + res.info["compile_s"] < 1.0
+
+
+# -- s_in = s_out against the analytical PMP -------------------------------------------------------
+
+
+@pytest.mark.skipif(not HAVE_PMP, reason="hev_ems_ros.strategies.pmp not written yet")
+@pytest.mark.parametrize("onoff", [False, True])
+def test_s_out_equals_pmp_equivalence_factor(insight, onoff):
+    """The paper's optimality check: the convex dual equals PMP's s for PMP's own on/off. PMP with
+    battery losses uses the same Hamiltonian price (J fuel per J of OCV i) as s_out."""
+    from hev_ems_ros.strategies.pmp import solve_pmp
+
+    vehicle, demand, model = insight
+    pmp = solve_pmp(vehicle, demand, 0.5, onoff, model, battery_losses=True)
+    res = solve_convex(vehicle, demand, 0.5, pmp.controls.engine_on if onoff else None, model)
+    check = compare_equivalence_factor(res.info["per_step"]["s_out"], pmp.info["equivalence_factor"], rel_tol=0.01)
+    assert check["match"], check
+    # and the convex optimum is no worse than PMP's controls on the plant (same on/off)
+    fuel_cvx = evaluate(vehicle, demand, res.controls, 0.5)[0].fuel_g
+    fuel_pmp = evaluate(vehicle, demand, pmp.controls, 0.5)[0].fuel_g
+    assert fuel_cvx == pytest.approx(fuel_pmp, rel=0.01)
