@@ -9,7 +9,8 @@ Rules, in the order they are applied (PLANT.md has the reasons):
 1. Engine. Off: no fuel, no torque, no drag (clutch open). On and idle <= w_dem <= max speed:
    coupled, T_i clipped to [0, T_max(w)], fuel m_f(w, T_i). On below idle speed with a gear
    engaged and the shaft turning: it idles and may drive through the slipping clutch,
-   0 <= T_i <= T_max(w_idle), fuel m_f(w_idle, T_i). On at standstill or in neutral (w_dem = 0):
+   0 <= T_i <= T_max(w_idle), fuel m_f(w_idle, T_i). While the shaft brakes (T_dem < 0) an on
+   engine gives T_i = 0 and burns m_f(w, 0). On at standstill or in neutral (w_dem = 0):
    T_i held at 0, idle fuel m_f(w_idle, 0). On above max speed: gear error, declutched at idle.
 2. Machine. w_e = k_em w_dem, T_e clipped to [T_min(w_e), T_max(w_e)]; above its max speed it
    gives no torque (flagged).
@@ -235,7 +236,7 @@ class Plant:
         self._pack = _ScalarPack(vehicle.battery)
 
     # -- stage 1 and 2: engine and machine, no SoE dependence, vectorised over steps --------------
-    def _engine(self, w_dem, gear, on, ti_cmd):
+    def _engine(self, w_dem, t_dem, gear, on, ti_cmd):
         eng = self.vehicle.engine
         w_idle, w_max = eng.idle_speed_radps, eng.max_speed_radps
         coupled_range = (w_dem >= w_idle) & (w_dem <= w_max)
@@ -243,7 +244,8 @@ class Plant:
         coupled = on & coupled_range
         gear_error = on & (w_dem > w_max)
         w_eng = np.where(coupled, w_dem, w_idle)
-        t_max = np.where(coupled | slipping, eng.max_torque_nm(w_eng), 0.0)
+        # PLANT.md: on and coupled while the shaft needs braking, T_i = 0 (no engine torque into a brake)
+        t_max = np.where((coupled | slipping) & (t_dem >= 0.0), eng.max_torque_nm(w_eng), 0.0)
         drives = coupled | slipping
         ti = np.where(drives, np.clip(ti_cmd, 0.0, t_max), 0.0)
         tol = torque_tolerance_nm(ti_cmd)
@@ -300,7 +302,7 @@ class Plant:
         if not (lo - 1e-9 <= soe0 <= hi + 1e-9):
             raise UserError(f"initial SoE {soe0} outside the battery's soe_limits [{lo}, {hi}]")
         on = controls.engine_on.astype(bool)
-        ti, drives, w_eng, fuel, flags = self._engine(w_dem, gear, on, controls.engine_torque_nm)
+        ti, drives, w_eng, fuel, flags = self._engine(w_dem, t_dem, gear, on, controls.engine_torque_nm)
         w_e, te_min, te_max = self._machine_limits(w_dem)
         te_cmd = controls.motor_torque_nm
         te = np.clip(te_cmd, te_min, te_max)
@@ -364,7 +366,7 @@ class Plant:
         coupled = on and w_idle <= w_dem <= w_max
         drives = coupled or (on and 0.0 < w_dem < w_idle and gear > 0)
         w_eng = w_dem if coupled else w_idle
-        ti = min(max(ti_cmd, 0.0), eng.max_torque.scalar(w_eng)) if drives else 0.0
+        ti = min(max(ti_cmd, 0.0), eng.max_torque.scalar(w_eng)) if drives and t_dem >= 0.0 else 0.0
         flags = ENGINE_TORQUE if abs(ti - ti_cmd) > 1e-6 * max(1.0, abs(ti_cmd)) else 0
         if on and w_dem > w_max:
             flags |= GEAR_ERROR

@@ -14,8 +14,7 @@ from hev_ems_ros.cycles import compute_demand, load_cycle
 from hev_ems_ros.errors import InfeasibleError, SolverError, UserError
 from hev_ems_ros.evaluate import evaluate
 from hev_ems_ros.plant import torque_tolerance_nm
-from hev_ems_ros.strategies.convex import (SLACK_TOLERANCE_W, compare_equivalence_factor, solve_convex,
-                                           step_data)
+from hev_ems_ros.strategies.convex import SLACK_TOLERANCE_W, compare_equivalence_factor, solve_convex, step_data
 from hev_ems_ros.vehicle import load_vehicle
 
 INSIGHT = Path(__file__).parents[1] / ".." / "shared" / "vehicles" / "vehicle_insight.yaml"
@@ -187,14 +186,13 @@ def test_bad_arguments(insight):
         solve_convex(vehicle, demand, 0.95, None, model)
 
 
-def test_default_vehicle_and_compile_time():
-    """The built-in vehicle on WLTC; compile + setup stay far from a per-step Python loop's seconds."""
+def test_default_vehicle_wltc():
+    """The built-in vehicle on WLTC (speed is shown by bench/bench_convex.py, not tested)."""
     vehicle = load_vehicle()
     demand = compute_demand(load_cycle("wltc_class3b"), vehicle)
     res = solve_convex(vehicle, demand)
     assert res.info["status"] == "optimal"
     assert res.info["soe_final_model"] == pytest.approx(0.5, abs=1e-7)
-    assert res.info["setup_s"] + res.info["compile_s"] < 1.0
 
 
 # -- s_in = s_out against the analytical PMP -------------------------------------------------------

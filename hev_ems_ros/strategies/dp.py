@@ -276,8 +276,7 @@ def _ctg(j_next, m_next, b_next, jb_next, lo, ds, s):
     s_m = lo + m_next * ds
     if s_m <= b_next:
         return j_next[m_next]
-    f = (s - b_next) / (s_m - b_next)
-    return jb_next + (j_next[m_next] - jb_next) * f
+    return np.inf
 
 
 @_njit(inline="always")

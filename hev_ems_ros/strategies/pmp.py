@@ -296,12 +296,14 @@ def decide_steps(st: PmpSteps, s: float, engine_onoff: bool = True, battery_loss
 
 
 def pmp_decide(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear, s: float, engine_onoff: bool = True,
-               vehicle: Vehicle | None = None, battery_losses: bool = False):
+               vehicle: Vehicle | None = None, battery_losses: bool = False, battery_window_w=None):
     """The PMP decision for arrays of steps: (engine_on, engine_torque_nm, motor_torque_nm, brake_torque_nm).
 
     ``vehicle`` (optional) gives the true torque limits; without it the model's interpolated ones.
+    ``battery_window_w`` (optional): (P_lo, P_hi) of P_batt in W instead of the frozen battery's, e.g.
+    the plant's ``battery.power_limits_w(measured SoE)`` online.
     """
-    st = prepare_steps(model, shaft_speed_radps, shaft_torque_nm, gear, vehicle)
+    st = prepare_steps(model, shaft_speed_radps, shaft_torque_nm, gear, vehicle, battery_window_w)
     on, ti, te, tb, _ = decide_steps(st, float(s), engine_onoff, battery_losses)
     return on, ti, te, tb
 
@@ -355,9 +357,13 @@ class ScalarPmpRule:
             return None
         return 2.0 * x / denom
 
-    def decide(self, w: float, t_dem: float, gear: int, s: float, engine_onoff: bool = True
-               ) -> tuple[bool, float, float, float]:
-        """(engine_on, engine_torque_nm, motor_torque_nm, brake_torque_nm) for one step."""
+    def decide(self, w: float, t_dem: float, gear: int, s: float, engine_onoff: bool = True,
+               battery_window_w: tuple[float, float] | None = None) -> tuple[bool, float, float, float]:
+        """(engine_on, engine_torque_nm, motor_torque_nm, brake_torque_nm) for one step.
+
+        ``battery_window_w``: (P_lo, P_hi) of P_batt instead of the frozen battery's (as ``pmp_decide``).
+        """
+        p_lo, p_hi = (self.p_lo, self.p_hi) if battery_window_w is None else battery_window_w
         k = self.k
         c = self.coef
         it = self._interp
@@ -367,8 +373,6 @@ class ScalarPmpRule:
         w_e = k * w
         if w_e > self.wm_max:
             m_lo = m_hi = 0.0
-        elif self._vehicle:
-            m_lo, m_hi = min(self._m_lo(w_e), 0.0), max(self._m_hi(w_e), 0.0)
         else:
             m_lo, m_hi = min(self._m_lo(w_e), 0.0), max(self._m_hi(w_e), 0.0)
         if can_drive:
@@ -376,12 +380,12 @@ class ScalarPmpRule:
         else:
             ti_max = 0.0
             a0 = self.a0_idle
-        r = self._root(b0, b1, b2, self.p_hi - self.p_aux)
+        r = self._root(b0, b1, b2, p_hi - self.p_aux)
         if r is None:
             bat_hi = math.inf if (b2 == 0.0 and b1 <= 0.0) else (-b1 / (2.0 * b2) if b2 > 0.0 else math.inf)
         else:
             bat_hi = r
-        r = self._root(b0, b1, b2, self.p_lo - self.p_aux)
+        r = self._root(b0, b1, b2, p_lo - self.p_aux)
         bat_lo = -math.inf if r is None else r
         e_lo, e_hi = max(m_lo, bat_lo), min(m_hi, bat_hi)
         te_full = t_dem / k
@@ -487,7 +491,7 @@ def _bracket(sm: _SoeModel, target: float):
     Starts from [1, 4] and widens geometrically; raises InfeasibleError naming the reachable range
     when even [0, S_MAX] does not bracket the target.
     """
-    s_lo, s_hi = 1.0, 4.0
+    s_lo, s_hi = min(1.0, 0.25 * S_MAX), min(4.0, S_MAX)
     f_lo, f_hi = sm.final(s_lo), sm.final(s_hi)
     while f_lo > target:
         if s_lo == 0.0:

@@ -1,0 +1,210 @@
+"""Dynamic programming on the original plant (hev_ems_ros.strategies.dp).
+
+The brute-force reference enumerates every control sequence of a tiny problem on the plant itself
+(``Plant.step``), so it shares with the DP only the candidate control grid, not the optimisation,
+the battery model or the constraint handling.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hev_ems_ros.cycles import Cycle, compute_demand, load_cycle
+from hev_ems_ros.errors import InfeasibleError
+from hev_ems_ros.plant import UNMET_DEMAND, Plant
+from hev_ems_ros.strategies import dp
+from hev_ems_ros.vehicle import load_vehicle
+
+
+@pytest.fixture(scope="module")
+def vehicle():
+    return load_vehicle()
+
+
+def small_battery(vehicle, scale: float):
+    """The vehicle with a battery ``scale`` times smaller: a few steps then move the SoE a lot."""
+    bat = dataclasses.replace(vehicle.battery, capacity_ah=vehicle.battery.capacity_ah / scale)
+    return dataclasses.replace(vehicle, battery=bat)
+
+
+def demand_of(vehicle, speeds_kmh):
+    kmh = np.asarray(speeds_kmh, dtype=float)
+    cycle = Cycle("tiny", np.arange(kmh.size, dtype=float), kmh / 3.6, None, "test")
+    return compute_demand(cycle, vehicle)
+
+
+def brute_force(vehicle, demand, table, soe0):
+    """Minimum raw fuel over all sequences of the table's controls, each step clean on the plant
+    (no saturation, demand met), final SoE >= SoE_0."""
+    plant = Plant(vehicle)
+    best = [np.inf, None]
+
+    def rec(k, soe, fuel, seq):
+        if k == demand.steps:
+            if soe >= soe0 and fuel < best[0]:
+                best[:] = [fuel, seq]
+            return
+        for u in np.flatnonzero(table.valid[k]):
+            r = plant.step(demand, k, soe, bool(table.engine_on[k, u]), float(table.engine_torque_nm[k, u]),
+                           float(table.motor_torque_nm[k, u]), float(table.brake_torque_nm[k, u]))
+            if r.flags == 0:
+                rec(k + 1, r.soe, fuel + r.fuel_rate_gps * float(demand.dt_s[k]), seq + [int(u)])
+
+    rec(0, soe0, 0.0, [])
+    return best[0]
+
+
+@pytest.mark.parametrize("scale, speeds, soe0, onoff", [
+    (100, [30, 35, 40, 42, 44, 45, 45], 0.5, True),  # battery power limits bind, SoE must come back
+    (200, [50, 52, 54, 55, 55, 56, 57], 0.3, True),  # SoE window's lower edge binds (min SoE 0.30 = 0.25 + ...)
+    (50, [0, 0, 5, 15, 25, 30, 30], 0.5, True),  # standstill, slipping clutch, launch
+    (50, [0, 0, 5, 15, 25, 30, 30], 0.5, False),  # engine always on: idling at standstill
+    (300, [60, 55, 50, 52, 54, 56, 58], 0.4, True),  # braking (regeneration grid) then traction
+])
+def test_dp_matches_brute_force(vehicle, scale, speeds, soe0, onoff):
+    # Grids chosen so that the DP and the enumeration see the same control set; the SoE grid is fine
+    # enough that the interpolation of the cost-to-go does not change the chosen sequence. The DP can
+    # never beat the enumeration (same controls, same constraints): that side is tight.
+    veh = small_battery(vehicle, scale)
+    demand = demand_of(veh, speeds)
+    kw = dict(n_torque=4, n_brake=2, map_knots=False)
+    table = dp.candidate_controls(veh, demand, onoff, **kw)
+    best = brute_force(veh, demand, table, soe0)
+    assert np.isfinite(best)
+    res = dp.solve_dp(veh, demand, soe0=soe0, engine_onoff=onoff, n_soe=2000, progress=False, **kw)
+    fuel = res.info["fuel_g"]
+    assert fuel >= best - 1e-9
+    assert fuel <= best * (1 + 1e-6) + 1e-9
+    assert res.info["soe_final"] >= soe0 - 1e-9
+    assert res.info["dp_cost_g"] == pytest.approx(fuel, rel=1e-12)
+    assert res.info["dp_plant_soe_mismatch"] < 1e-12
+    if not onoff:
+        assert res.controls.engine_on.all()
+
+
+@pytest.mark.parametrize("onoff", [True, False])
+def test_coarse_soe_grid_stays_feasible(vehicle, onoff):
+    # The boundary line keeps the cells cut by the infeasible region usable: with 7 SoE points a DP
+    # that interpolates towards an infinite cost-to-go finds no path here; ours finds one (not the
+    # optimum at this grid, but feasible and never better than the enumeration).
+    veh = small_battery(vehicle, 50)
+    demand = demand_of(veh, [0, 0, 5, 15, 25, 30, 30])
+    kw = dict(n_torque=4, n_brake=2, map_knots=False)
+    best = brute_force(veh, demand, dp.candidate_controls(veh, demand, onoff, **kw), 0.5)
+    for n in (7, 13, 25):
+        res = dp.solve_dp(veh, demand, engine_onoff=onoff, n_soe=n, progress=False, **kw)
+        assert res.info["soe_final"] >= 0.5 - 1e-9
+        assert best - 1e-9 <= res.info["fuel_g"] <= best * 1.1
+
+
+def test_control_grid_has_exact_electric_and_engine_only_points(vehicle):
+    demand = compute_demand(load_cycle("nedc"), vehicle)
+    table = dp.candidate_controls(vehicle, demand, True)
+    k_em = vehicle.machine.speed_ratio_to_engine
+    t = demand.shaft_torque_nm
+    w_e = k_em * demand.shaft_speed_radps
+    te_max = vehicle.machine.max_torque_nm(w_e)
+    off = table.valid & ~table.engine_on
+    electric_ok = (t >= 0) & (t / k_em <= te_max)
+    has_electric = np.any(off & (table.motor_torque_nm == (t / k_em)[:, None]) & (table.engine_torque_nm == 0), axis=1)
+    assert np.array_equal(has_electric[electric_ok], np.ones(electric_ok.sum(), bool))
+    w = demand.shaft_speed_radps
+    eng = vehicle.engine
+    engine_alone = (t > 0) & (w >= eng.idle_speed_radps) & (t <= eng.max_torque_nm(w))
+    on = table.valid & table.engine_on
+    has_engine_only = np.any(on & (table.motor_torque_nm == 0) & (table.engine_torque_nm == t[:, None]), axis=1)
+    assert engine_alone.sum() > 100
+    assert has_engine_only[engine_alone].all()
+    # braking: the full-regeneration point (or the machine's limit) is there, friction takes the rest
+    braking = t < 0
+    regen = np.maximum(vehicle.machine.min_torque_nm(w_e), t / k_em)
+    has_regen = np.any(off & np.isclose(table.motor_torque_nm, regen[:, None], rtol=0, atol=1e-12), axis=1)
+    assert has_regen[braking].all()
+    balance = k_em * table.motor_torque_nm + table.engine_torque_nm + table.brake_torque_nm - t[:, None]
+    assert np.all(np.abs(balance[table.valid]) < 1e-9 * np.maximum(1, np.abs(t))[np.nonzero(table.valid)[0]])
+
+
+@pytest.fixture(scope="module")
+def nedc_default(vehicle):
+    demand = compute_demand(load_cycle("nedc"), vehicle)
+    return demand, dp.solve_dp(vehicle, demand, n_soe=500, progress=False)
+
+
+def test_nedc_final_soe_window_and_plant(vehicle, nedc_default):
+    demand, res = nedc_default
+    lo, hi = vehicle.battery.soe_limits
+    info = res.info
+    assert res.method == "dp" and len(res.controls) == demand.steps
+    assert info["soe_final"] >= 0.5 - 1e-9
+    assert info["soe_min"] >= lo - 1e-12 and info["soe_max"] <= hi + 1e-12
+    assert info["dp_plant_soe_mismatch"] < 1e-12
+    assert info["dp_cost_g"] == pytest.approx(info["fuel_g"], rel=1e-12)
+    assert info["plant_flags_any"] & UNMET_DEMAND == 0
+    assert 0.0 < info["fuel_g"] and info["lowest_feasible_soe0"] < 0.5
+    assert "SoE_N >= SoE_0" in info["final_soe_rule"]
+
+
+def test_pure_electric_at_low_demand(vehicle, nedc_default):
+    demand, res = nedc_default
+    c = res.controls
+    t, w = demand.shaft_torque_nm, demand.shaft_speed_radps
+    low = (t > 0) & (t < 15) & (w > 0)
+    assert low.sum() > 50
+    electric = ~c.engine_on & (c.motor_torque_nm == t / vehicle.machine.speed_ratio_to_engine)
+    assert electric[low].mean() > 0.6
+    # every engine-off traction step is exactly pure electric (no torque grid error braked away)
+    off_traction = ~c.engine_on & (t > 0)
+    assert np.all(c.motor_torque_nm[off_traction] == t[off_traction] / vehicle.machine.speed_ratio_to_engine)
+    assert np.all(c.brake_torque_nm[off_traction] == 0)
+
+
+def test_window_binds_and_holds(vehicle):
+    # a battery so small that the DP wants more than the window: both the power and window limits act
+    veh = small_battery(vehicle, 100)
+    demand = compute_demand(load_cycle("nedc"), veh)
+    demand = dataclasses.replace(demand, **{f: getattr(demand, f)[:200] for f in (
+        "time_s", "dt_s", "speed_mps", "accel_mps2", "gear", "wheel_speed_radps", "wheel_torque_nm", "gear_ratio",
+        "gearbox_efficiency", "shaft_speed_radps", "shaft_torque_nm")})
+    res = dp.solve_dp(veh, demand, n_soe=300, progress=False)
+    lo, hi = veh.battery.soe_limits
+    assert res.info["soe_min"] >= lo - 1e-12 and res.info["soe_max"] <= hi + 1e-12
+    assert res.info["soe_min"] < lo + 0.02 or res.info["soe_max"] > hi - 0.02  # the window was reached
+    assert res.info["soe_final"] >= 0.5 - 1e-9
+
+
+def test_engine_always_on(vehicle, nedc_default):
+    demand, res_onoff = nedc_default
+    res = dp.solve_dp(vehicle, demand, n_soe=500, engine_onoff=False, progress=False)
+    assert res.controls.engine_on.all() and not res.engine_onoff
+    plant = Plant(vehicle).simulate(demand, res.controls, 0.5)
+    assert plant.engine_on.all() and plant.demand_met.all()
+    stand = demand.shaft_speed_radps == 0
+    idle = float(vehicle.engine.fuel_rate_gps(vehicle.engine.idle_speed_radps, 0.0))
+    assert stand.sum() > 100
+    assert np.allclose(plant.fuel_rate_gps[stand], idle, rtol=0, atol=1e-12)
+    assert res.info["fuel_g"] > res_onoff.info["fuel_g"] * 1.1
+    assert res.info["soe_final"] >= 0.5 - 1e-9
+
+
+def test_demand_beyond_both_machines(vehicle):
+    demand = demand_of(vehicle, [10, 12, 14, 80, 80])  # step 2: +66 km/h in one second
+    with pytest.raises(InfeasibleError, match=r"step 2 \(t = 2 s\)"):
+        dp.solve_dp(vehicle, demand, n_soe=100, progress=False)
+
+
+def test_final_soe_unreachable(vehicle):
+    # standing still with the engine always on: nothing can charge, the accessories drain the battery
+    demand = demand_of(vehicle, [0] * 6)
+    with pytest.raises(InfeasibleError, match="lowest initial SoE"):
+        dp.solve_dp(vehicle, demand, n_soe=100, engine_onoff=False, progress=False)
+
+
+def test_grid_study_rows(vehicle):
+    veh = small_battery(vehicle, 20)
+    demand = demand_of(veh, [0, 10, 20, 30, 35, 35, 30, 20, 10, 0])
+    rows = dp.grid_study(veh, demand, grids=(100, 200))
+    assert [r["n_soe"] for r in rows] == [100, 200]
+    assert rows[0]["change_pct"] is None and isinstance(rows[1]["change_pct"], float)
+    assert all(r["soe_final"] >= 0.5 - 1e-9 and r["fuel_g"] > 0 for r in rows)

@@ -1,0 +1,317 @@
+"""Analytical PMP (hev_ems_ros/strategies/pmp.py): Eq. 28 and its clipping, the on/off rule and the
+threshold erratum, balanced splits, the equivalence factor and switching time, scalar == vectorised."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from hev_ems_ros.convex_model import fit_convex_model
+from hev_ems_ros.cycles import compute_demand, load_cycle
+from hev_ems_ros.errors import InfeasibleError, SolverError, UserError
+from hev_ems_ros.evaluate import evaluate
+from hev_ems_ros.strategies import pmp
+from hev_ems_ros.vehicle import load_vehicle
+
+from pathlib import Path
+
+SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
+
+INSIGHT = SHARED / "vehicles" / "vehicle_insight.yaml"
+
+
+def _vehicles():
+    out = [pytest.param("default", id="default")]
+    out.append(pytest.param(str(INSIGHT), id="insight",
+                            marks=pytest.mark.skipif(not INSIGHT.is_file(), reason=f"{INSIGHT} absent")))
+    return out
+
+
+_CACHE: dict = {}
+
+
+def _setup(name: str):
+    """(vehicle, model, NEDC demand, {engine_onoff: StrategyResult}) cached per vehicle."""
+    if name not in _CACHE:
+        v = load_vehicle() if name == "default" else load_vehicle(name)
+        m = fit_convex_model(v)
+        d = compute_demand(load_cycle("nedc"), v)
+        res = {onoff: pmp.solve_pmp(v, d, engine_onoff=onoff, model=m) for onoff in (False, True)}
+        _CACHE[name] = (v, m, d, res)
+    return _CACHE[name]
+
+
+def _frozen_window(m):
+    i_max = min(m.i_max_a, m.ocv_v / (2 * m.r_ohm))
+    return m.ocv_v * m.i_min_a - m.r_ohm * m.i_min_a**2, m.ocv_v * i_max - m.r_ohm * i_max**2
+
+
+def _random_traction(v, m, n, rng, below_idle_share=0.2):
+    """Random coupled / slipping traction points: speed, torque, gear."""
+    w_idle, w_max = m.engine_idle_speed_radps, m.engine_max_speed_radps
+    w = rng.uniform(w_idle, w_max, n)
+    slip = rng.random(n) < below_idle_share
+    w[slip] = rng.uniform(1.0, w_idle, slip.sum())
+    t_top = v.engine.max_torque_nm(np.clip(w, w_idle, w_max)) + v.machine.max_torque_nm(w)
+    t = rng.uniform(0.0, 1.05, n) * t_top
+    return w, t, np.ones(n, dtype=int)
+
+
+def _h_on_grid(v, m, w, t, s, n_grid=20001, losses=False):
+    """Min over a fine T_e grid of H_on on the feasible set, computed here from first principles."""
+    k = m.speed_ratio_to_engine
+    a0, a1, a2, b0, b1, b2 = (float(c) for c in m.coefficients(w))
+    w_eng = min(max(w, m.engine_idle_speed_radps), m.engine_max_speed_radps)
+    t_eng = float(v.engine.max_torque_nm(w_eng))
+    te = np.linspace(float(v.machine.min_torque_nm(k * w)), float(v.machine.max_torque_nm(k * w)), n_grid)
+    ti = t - k * te
+    p = b0 + b1 * te + b2 * te**2 + m.accessory_power_w
+    p_lo, p_hi = _frozen_window(m)
+    ok = (ti >= 0) & (ti <= t_eng) & (p >= p_lo) & (p <= p_hi)
+    if losses:
+        i = (m.ocv_v - np.sqrt(np.maximum(m.ocv_v**2 - 4 * m.r_ohm * p, 0))) / (2 * m.r_ohm)
+        elec = s * m.ocv_v * i
+    else:
+        elec = s * p
+    h = a0 + a1 * ti + a2 * ti**2 + elec
+    return np.where(ok, h, np.inf), te, ok
+
+
+@pytest.mark.parametrize("losses", [False, True], ids=["lossless", "battery_losses"])
+@pytest.mark.parametrize("name", _vehicles())
+def test_clipped_eq28_minimises_h_on_over_a_grid(name, losses):
+    v, m, _, _ = _setup(name)
+    rng = np.random.default_rng(1)
+    w, t, g = _random_traction(v, m, 150, rng)
+    s = rng.uniform(1.0, 4.0, w.size)
+    checked = 0
+    for k in range(w.size):
+        on, ti, te, tb = pmp.pmp_decide(m, w[k:k + 1], t[k:k + 1], g[k:k + 1], s[k], engine_onoff=False,
+                                        vehicle=v, battery_losses=losses)
+        h, grid, ok = _h_on_grid(v, m, w[k], t[k], s[k], losses=losses)
+        if not ok.any():
+            continue  # demand beyond engine + machine + battery
+        checked += 1
+        a0, a1, a2, b0, b1, b2 = (float(c) for c in m.coefficients(w[k]))
+        p = b0 + b1 * te[0] + b2 * te[0] ** 2 + m.accessory_power_w
+        if losses:
+            i = (m.ocv_v - np.sqrt(m.ocv_v**2 - 4 * m.r_ohm * p)) / (2 * m.r_ohm)
+            elec = s[k] * m.ocv_v * i
+        else:
+            elec = s[k] * p
+        h_pmp = a0 + a1 * ti[0] + a2 * ti[0] ** 2 + elec
+        assert on[0] and tb[0] == 0.0
+        assert ti[0] == pytest.approx(t[k] - te[0], abs=1e-9)  # k_em = 1 here; balanced
+        step = grid[1] - grid[0]
+        assert grid[ok].min() - step <= te[0] <= grid[ok].max() + step  # feasible (to the grid's resolution)
+        assert h_pmp <= h.min() + 1e-9 * abs(h.min()) + 1e-6
+    assert checked > 100
+
+
+@pytest.mark.parametrize("name", _vehicles())
+def test_engine_state_minimises_the_hamiltonian(name):
+    v, m, _, _ = _setup(name)
+    rng = np.random.default_rng(2)
+    w, t, g = _random_traction(v, m, 3000, rng)
+    s = 2.5
+    on, ti, te, _ = pmp.pmp_decide(m, w, t, g, s, engine_onoff=True, vehicle=v)
+    _, ti1, te1, _ = pmp.pmp_decide(m, w, t, g, s, engine_onoff=False, vehicle=v)
+    a0, a1, a2, b0, b1, b2 = m.coefficients(w)
+    pa = m.accessory_power_w
+    h_on = a0 + a1 * ti1 + a2 * ti1**2 + s * (b0 + b1 * te1 + b2 * te1**2 + pa)
+    h_off = s * (b0 + b1 * t + b2 * t**2 + pa)
+    p_lo, p_hi = _frozen_window(m)
+    p_off = b0 + b1 * t + b2 * t**2 + pa
+    off_ok = (t <= v.machine.max_torque_nm(w)) & (p_off <= p_hi) & (p_off >= p_lo)
+    expect_on = ~off_ok | (h_on <= h_off)
+    assert np.array_equal(on, expect_on)
+    assert np.all(ti[~on] == 0.0) and np.allclose(te[~on], t[~on])
+    assert 0.05 < on.mean() < 0.95  # both states occur
+
+
+@pytest.mark.parametrize("name", _vehicles())
+def test_thresholds_erratum(name):
+    """Where no limit is active the corrected thresholds are the Hamiltonian comparison; the printed ones are not."""
+    v, m, _, _ = _setup(name)
+    assert m.speed_ratio_to_engine == 1.0
+    rng = np.random.default_rng(3)
+    n = 40000
+    w = rng.uniform(m.engine_idle_speed_radps, m.engine_max_speed_radps, n)
+    s = rng.choice([1.5, 2.0, 2.5, 3.0, 3.5, 4.0], n)
+    a0, a1, a2, b0, b1, b2 = m.coefficients(w)
+    t1, t2 = pmp.engine_on_thresholds(a0, a1, a2, b1, b2, s)
+    t = rng.uniform(0.3, 1.5, n) * t2
+    g = np.ones(n, dtype=int)
+    st = pmp.prepare_steps(m, w, t, g, v)
+    te_star = pmp.eq28_machine_torque(a1, a2, b1, b2, t, s)
+    # no limit active: both states feasible, Eq. 28 strictly inside the on-interval; T_dem >= 0 because
+    # when braking PLANT.md's rule (T_i = 0, regenerate) overrides the Hamiltonian's wish to charge
+    free = (b2 > 0) & st.off_ok & st.on_ok & (te_star > st.te_lo) & (te_star < st.te_hi) & (t >= 0)
+    assert free.sum() > 2000
+    on = np.zeros(n, bool)
+    for si in np.unique(s):
+        sel = s == si
+        on[sel] = pmp.pmp_decide(m, w[sel], t[sel], g[sel], si, vehicle=v)[0]
+    by_threshold = (t <= t1) | (t >= t2)
+    assert np.array_equal(on[free], by_threshold[free])
+    assert 0.1 < on[free].mean() < 0.9
+    p1, p2 = pmp.engine_on_thresholds(a0, a1, a2, b1, b2, s, printed=True)
+    by_printed = (t <= p1) | (t >= p2)
+    assert np.count_nonzero(by_printed[free] != on[free]) > 0.05 * free.sum()
+
+
+@pytest.mark.parametrize("engine_onoff", [False, True], ids=["always_on", "onoff"])
+@pytest.mark.parametrize("name", _vehicles())
+def test_every_split_balances_and_the_plant_flags_nothing(name, engine_onoff):
+    v, m, d, res = _setup(name)
+    r = res[engine_onoff]
+    c = r.controls
+    k = v.machine.speed_ratio_to_engine
+    w, t = d.shaft_speed_radps, d.shaft_torque_nm
+    drives = c.engine_on & (w > 0) & (d.gear > 0)
+    resid = t - (k * c.motor_torque_nm + np.where(drives, c.engine_torque_nm, 0.0) + c.brake_torque_nm)
+    assert np.max(np.abs(resid) / np.maximum(1, np.abs(t))) < 1e-9
+    assert np.all(c.brake_torque_nm <= 0.0) and np.all(c.engine_torque_nm >= 0.0)
+    assert np.all(c.engine_torque_nm[~c.engine_on] == 0.0)
+    assert np.all(c.brake_torque_nm[t >= 0] == 0.0)
+    w_eng = np.clip(w, v.engine.idle_speed_radps, v.engine.max_speed_radps)
+    assert np.all(c.engine_torque_nm <= v.engine.max_torque_nm(w_eng) + 1e-9)
+    assert np.all(c.motor_torque_nm <= v.machine.max_torque_nm(k * w) + 1e-9)
+    assert np.all(c.motor_torque_nm >= v.machine.min_torque_nm(k * w) - 1e-9)
+    if engine_onoff:
+        assert 0.05 < c.engine_on.mean() < 0.9
+        assert not c.engine_on[t < 0].any()  # braking: on would only burn a0
+    else:
+        assert c.engine_on.all()
+    score, plant = evaluate(v, d, c, 0.5)
+    assert score.feasible
+    assert np.all(plant.flags == 0), "the plant had to change a commanded split"
+    assert abs(r.info["soe_final_model"] - 0.5) < 1e-4
+    assert abs(score.soe_final - 0.5) < 0.02  # the plant is not the convex model, but close
+
+
+@pytest.mark.parametrize("name", _vehicles())
+def test_onoff_cuts_fuel_against_always_on(name):
+    v, m, d, res = _setup(name)
+    s_ref = res[True].info["equivalence_factor"]
+    on_always = evaluate(v, d, res[False].controls, 0.5, s_ref)[0]
+    on_off = evaluate(v, d, res[True].controls, 0.5, s_ref)[0]
+    assert on_always.feasible and on_off.feasible
+    assert on_off.fuel_corrected_l_per_100km < 0.85 * on_always.fuel_corrected_l_per_100km
+
+
+@pytest.mark.parametrize("name", _vehicles())
+def test_switching_time_meets_the_target(name):
+    v, m, d, res = _setup(name)
+    info = res[True].info
+    s1, s2 = info["s1"], info["s2"]
+    assert s1 is not None and s1 < s2 and (s2 - s1) <= 1e-9 * s2
+    f1, f2 = pmp.final_soe_vs_s(m, d, [s1, s2], vehicle=v)
+    assert f1 < 0.5 < f2  # the target lies inside the jump of SoE_N(s)
+    assert d.time_s[0] <= info["switching_time_s"] <= d.time_s[-1] + d.dt_s[-1]
+    # recompute the convex model's SoE from the returned controls, independently of pmp.py
+    c = res[True].controls
+    _, _, _, b0, b1, b2 = m.coefficients(d.shaft_speed_radps)
+    te = c.motor_torque_nm
+    p = b0 + b1 * te + b2 * te**2 + m.accessory_power_w
+    i = (m.ocv_v - np.sqrt(m.ocv_v**2 - 4 * m.r_ohm * p)) / (2 * m.r_ohm)
+    soe_n = 0.5 - np.sum(m.ocv_v * i * d.dt_s) / m.energy_j
+    assert abs(soe_n - 0.5) < 1e-4
+    # another target, same machinery
+    r = pmp.solve_pmp(v, d, model=m, soe_target=0.52)
+    assert abs(r.info["soe_final_model"] - 0.52) < 1e-4
+
+
+@pytest.mark.parametrize("name", _vehicles())
+def test_soe_final_is_monotone_in_s_continuous_always_on_and_jumps_with_onoff(name):
+    """The paper's Fig. 5: SoE_N(s) at constant s, on a fine grid around each s*."""
+    v, m, d, res = _setup(name)
+    steps = {}
+    for onoff in (False, True):
+        s0 = res[onoff].info["equivalence_factor"]
+        f = pmp.final_soe_vs_s(m, d, np.linspace(s0 - 0.02, s0 + 0.02, 2001), engine_onoff=onoff, vehicle=v)
+        steps[onoff] = np.diff(f)
+        assert np.all(steps[onoff] >= -1e-12)
+    assert steps[False].max() < 3.0 * np.median(steps[False])  # continuous
+    assert steps[True].max() > max(0.01, 1000.0 * np.median(steps[True]))  # a jump
+    assert res[False].info["s1"] is None
+
+
+def test_fast_soe_path_equals_the_full_decision():
+    v, m, d, _ = _setup("default")
+    st = pmp.prepare_steps(m, d.shaft_speed_radps, d.shaft_torque_nm, d.gear, v)
+    for onoff in (False, True):
+        sm = pmp._SoeModel(st, d.dt_s, m.energy_j, 0.5, onoff, False)
+        for s in (0.0, 0.7, 2.3, 2.7877, 9.0):
+            assert sm.final(s) == pytest.approx(sm.evaluate(s)[0], abs=1e-13)
+
+
+def _short_demand(d, n):
+    fields = {f.name: getattr(d, f.name) for f in dataclasses.fields(d)}
+    for key, val in fields.items():
+        if isinstance(val, np.ndarray):
+            fields[key] = val[:n]
+    fields["distance_m"] = float(np.sum(d.speed_mps[:n] * d.dt_s[:n]))
+    return type(d)(**fields)
+
+
+def test_unreachable_target_and_bracket_edge_raise_clear_errors(monkeypatch):
+    v, m, d, _ = _setup("default")
+    short = _short_demand(d, 60)  # one minute of the urban part: little room to move the SoE
+    with pytest.raises(InfeasibleError, match=r"unreachable.*SoE_N in \[.*above it"):
+        pmp.solve_pmp(v, short, model=m, soe_target=0.7)
+    with pytest.raises(InfeasibleError, match=r"unreachable.*SoE_N in \[.*below it"):
+        pmp.solve_pmp(v, short, model=m, soe_target=0.3)
+    with pytest.raises(UserError, match="soe_limits"):
+        pmp.solve_pmp(v, short, model=m, soe_target=0.99)
+    # a narrower search range cannot bracket the NEDC solution (s* ~ 2.3) ...
+    monkeypatch.setattr(pmp, "S_MAX", 1.5)
+    with pytest.raises(InfeasibleError, match="s in \\[0, 1.5\\]"):
+        pmp.solve_pmp(v, d, model=m, engine_onoff=False)
+    # ... and a target met only at its widest s is an edge, not an optimum
+    monkeypatch.setattr(pmp, "S_MAX", 2.2)
+    top = float(pmp.final_soe_vs_s(m, d, [2.2], engine_onoff=False, vehicle=v)[0])
+    assert 0.25 < top < 0.5
+    with pytest.raises(SolverError, match="edge of its bracket"):
+        pmp.solve_pmp(v, d, model=m, soe_target=top, engine_onoff=False, respect_plant_battery=False)
+
+
+@pytest.mark.parametrize("use_vehicle", [True, False], ids=["vehicle_limits", "model_limits"])
+@pytest.mark.parametrize("name", _vehicles())
+def test_scalar_rule_equals_vectorised(name, use_vehicle):
+    v, m, _, _ = _setup(name)
+    veh = v if use_vehicle else None
+    rule = pmp.ScalarPmpRule(m, veh)
+    rng = np.random.default_rng(4)
+    n = 3000
+    w, t, g = _random_traction(v, m, n, rng)
+    # add braking, standstill, neutral, over-speed points
+    w[:300] = rng.uniform(1.0, m.engine_max_speed_radps, 300)
+    t[:300] = -rng.uniform(0.0, 200.0, 300)
+    w[300:350] = 0.0
+    t[300:350] = 0.0
+    g[350:400] = 0
+    w[350:400] = 0.0
+    w[400:450] = rng.uniform(m.engine_max_speed_radps, 1.2 * m.engine_max_speed_radps, 50)
+    window = (0.6 * pmp.battery_power_limits_w(m)[0], 0.5 * pmp.battery_power_limits_w(m)[1])
+    for onoff, bw in ((False, None), (True, None), (True, window)):
+        s = 2.6
+        on, ti, te, tb = pmp.pmp_decide(m, w, t, g, s, engine_onoff=onoff, vehicle=veh, battery_window_w=bw)
+        for k in range(n):
+            o, a, b, c = rule.decide(float(w[k]), float(t[k]), int(g[k]), s, onoff, bw)
+            assert o == bool(on[k]), k
+            assert (a, b, c) == pytest.approx((ti[k], te[k], tb[k]), abs=1e-9), k
+
+
+def test_solve_result_shape_and_info():
+    v, m, d, res = _setup("default")
+    r = res[True]
+    assert r.method == "pmp" and r.engine_onoff is True and len(r.controls) == d.steps
+    for key in ("equivalence_factor", "s1", "s2", "switching_time_s", "iterations", "variant", "soe_final_model"):
+        assert key in r.info
+    assert r.info["variant"] == "lossless"
+    lossy = pmp.solve_pmp(v, d, model=m, battery_losses=True)
+    assert lossy.info["variant"] == "battery_losses"
+    assert abs(lossy.info["soe_final_model"] - 0.5) < 1e-4
+    assert evaluate(v, d, lossy.controls, 0.5)[0].feasible
