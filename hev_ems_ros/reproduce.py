@@ -68,7 +68,8 @@ def _soe_figure(runs: dict[tuple[str, bool], OfflineRun], cycle: str, path: Path
     plt.close(fig)
 
 
-def _fig5(vehicle, demand, path: Path, title: str) -> dict:
+def _fig5(run: OfflineRun, path: Path, title: str) -> None:
+    """Final SoE (convex model) against a constant s around the PMP factor, on/off and always on."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -76,10 +77,13 @@ def _fig5(vehicle, demand, path: Path, title: str) -> dict:
 
     from .strategies.pmp import final_soe_vs_s
 
-    data = final_soe_vs_s(vehicle, demand)
+    s_values = np.linspace(0.6 * run.s_ref, 1.4 * run.s_ref, 400)
     fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(data["s"], data["soe_final"], ".-", ms=3, lw=0.8)
-    ax.axhline(data.get("soe_target", 0.5), color="k", lw=0.8, ls="--", label="target")
+    for onoff, label in ((True, "engine on/off"), (False, "engine always on")):
+        soe = final_soe_vs_s(run.model, run.demand, s_values, run.soe0, onoff, run.vehicle)
+        ax.plot(s_values, soe, ".-" if onoff else "-", ms=2, lw=0.8, label=label)
+    ax.axhline(run.soe0, color="k", lw=0.8, ls="--", label="target")
+    ax.axvline(run.s_ref, color="grey", lw=0.8, ls=":", label=f"s_ref = {run.s_ref:.3f}")
     ax.set_xlabel("constant equivalence factor s")
     ax.set_ylabel("final SoE (convex model)")
     ax.set_title(title)
@@ -88,7 +92,6 @@ def _fig5(vehicle, demand, path: Path, title: str) -> dict:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    return data
 
 
 def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print) -> Path:
@@ -158,7 +161,7 @@ def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print) -> Path:
         f67 = fig_dir / f"soe_artemis_motorway_{slug}.png"
         _soe_figure(runs, "artemis_motorway_130", f67, f"{name}: SoE on ARTEMIS motorway 130, DP vs convex vs PMP")
         f5 = fig_dir / f"final_soe_vs_s_nedc_{slug}.png"
-        _fig5(vehicle, demand, f5, f"{name}: final SoE vs constant s, NEDC, on/off (Fig. 5)")
+        _fig5(runs[("nedc", True)], f5, f"{name}: final SoE vs constant s on NEDC (Fig. 5)")
         md += [f"![SoE trajectories]({f67.relative_to(out_dir)})", "", f"![final SoE vs s]({f5.relative_to(out_dir)})", ""]
         summary["vehicles"][name] = {f"{c}/{'onoff' if o else 'always_on'}": r.to_dict() for (c, o), r in runs.items()}
         summary["vehicles"][name]["grid_study"] = study

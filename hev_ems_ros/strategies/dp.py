@@ -276,7 +276,8 @@ def _ctg(j_next, m_next, b_next, jb_next, lo, ds, s):
     s_m = lo + m_next * ds
     if s_m <= b_next:
         return j_next[m_next]
-    return np.inf
+    f = (s - b_next) / (s_m - b_next)
+    return jb_next + (j_next[m_next] - jb_next) * f
 
 
 @_njit(inline="always")

@@ -1,0 +1,255 @@
+"""EmsNode: the online EMS as a ROS 2 node (thin: parse the demand, call the core, publish the split).
+
+Subscribes ``/hev/demand`` (PowertrainDemand), publishes one ``/hev/torque_split`` (TorqueSplit)
+per demand, echoing its ``step``, and ``/diagnostics``. The decision itself is the ROS-free
+``strategies.adaptive.OnlineEms``. Torques are never NaN: a core that raises or returns a
+non-finite torque is replaced by its ``fallback_split`` (status FALLBACK, counted, diagnostics
+WARN); ``equivalence_factor`` is NaN only when the split has none (the message's convention).
+
+Parameters (declared with descriptors; ``config/ems.yaml``): ``vehicle`` (read-only: built-in name
+or YAML path), ``strategy`` (adaptive | fixed | plan), ``diagnostics_period_steps`` and every entry
+of ``OnlineEms.PARAMETERS``. A change at run time is validated (ranges, ``validate_params``) and
+rejected with the reason, else the core is rebuilt and continues from the last SoE seen.
+
+Run alone: ``hev-ems-node --ros-args --params-file config/ems.yaml`` or ``ros2 run hev_ems_ros
+ems_node``.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from . import ros_env
+from .ros_util import declare_all, diagnostic_array, percentiles_us, result, stamp
+
+NODE_NAME = "hev_ems"
+STRATEGIES = ("adaptive", "fixed", "plan")
+STATUS_CODES = {"OK": 0, "SATURATED": 1, "FALLBACK": 2}
+
+# Parameters of the node itself (the core's come from OnlineEms.PARAMETERS).
+NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
+    "strategy": ("adaptive", "online strategy: adaptive (s adapted to the SoE), fixed (constant s) "
+                             "or plan (follows an offline plan)", None),
+    "diagnostics_period_steps": (100, "publish /diagnostics every this many demands (and on a "
+                                      "status change)", (1, 1_000_000)),
+}
+
+
+def default_core_factory():
+    """The OnlineEms class (imported on first use)."""
+    from .strategies.adaptive import OnlineEms
+
+    return OnlineEms
+
+
+class EmsNode(Node):
+    """The EMS node. ``vehicle``: a Vehicle (in-process) or None (loaded from the ``vehicle``
+    parameter). ``core_factory``: a class with OnlineEms's interface (tests inject one).
+    ``plan``: passed to the core for strategy ``plan``."""
+
+    def __init__(self, *, context=None, vehicle=None, core_factory: Callable | None = None, plan=None,
+                 parameter_overrides: list[Parameter] | None = None, cli_args: list[str] | None = None,
+                 node_name: str = NODE_NAME) -> None:
+        super().__init__(node_name, context=context, parameter_overrides=parameter_overrides,
+                         cli_args=cli_args)
+        self._factory = core_factory or default_core_factory()
+        core_spec: Mapping[str, tuple] = getattr(self._factory, "PARAMETERS", {})
+        self._core_names = tuple(core_spec)
+        from .ros_util import descriptor
+
+        vehicle_default = "default"
+        self.declare_parameter("vehicle", vehicle_default, descriptor(
+            "vehicle", vehicle_default, "vehicle: built-in name or YAML file (read at start)", read_only=True))
+        self._node_values = declare_all(self, NODE_PARAMETERS)
+        self._core_values = declare_all(self, {k: tuple(v) for k, v in core_spec.items()})
+        if vehicle is None:
+            from .vehicle import load_vehicle
+
+            vehicle = load_vehicle(self.get_parameter("vehicle").value)
+        self.vehicle = vehicle
+        self._plan = plan
+        problems = self._problems(self._node_values, self._core_values)
+        if problems:
+            raise ValueError("EMS parameters: " + "; ".join(problems))
+        self.core = self._build(self._node_values["strategy"], self._core_values)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        self._pub = self.create_publisher(self._msg("TorqueSplit"), ros_env.TOPIC_TORQUE_SPLIT,
+                                          ros_env.qos_torque_split())
+        self._diag = self.create_publisher(_diagnostic_array_type(), ros_env.TOPIC_DIAGNOSTICS,
+                                           ros_env.qos_diagnostics())
+        self._sub = self.create_subscription(self._msg("PowertrainDemand"), ros_env.TOPIC_DEMAND,
+                                             self._on_demand, ros_env.qos_demand())
+        self._split_cls = self._msg("TorqueSplit")
+        self._last_step: int | None = None
+        self._last_soe = 0.5
+        self._last_level = "OK"
+        self.decision_times_s: list[float] = []
+        self.counts = {"demands": 0, "ok": 0, "saturated": 0, "fallback": 0, "errors": 0, "resets": 0}
+        self.get_logger().info(f"EMS ready: strategy {self._node_values['strategy']}, vehicle {vehicle.name}")
+
+    @staticmethod
+    def _msg(name: str):
+        from hev_ems_msgs import msg
+
+        return getattr(msg, name)
+
+    # -- parameters ---------------------------------------------------------------------------
+
+    @property
+    def params(self) -> dict[str, Any]:
+        """The EMS parameters in force (what a recording stores)."""
+        return {"strategy": self._node_values["strategy"], **self._core_values}
+
+    def _problems(self, node_values: Mapping[str, Any], core_values: Mapping[str, Any]) -> list[str]:
+        problems = []
+        if node_values["strategy"] not in STRATEGIES:
+            problems.append(f"strategy {node_values['strategy']!r} unknown (choose from {', '.join(STRATEGIES)})")
+        validate = getattr(self._factory, "validate_params", None)
+        if validate is not None:
+            problems += list(validate(dict(core_values)))
+        return problems
+
+    def _build(self, strategy: str, core_values: Mapping[str, Any]):
+        return self._factory(self.vehicle, mode=strategy, params=dict(core_values), plan=self._plan)
+
+    def _on_set_parameters(self, params: list[Parameter]):
+        node_values, core_values = dict(self._node_values), dict(self._core_values)
+        for p in params:
+            if p.name == "vehicle":
+                return result(False, "vehicle is read-only (restart the node to change it)")
+            if p.name in node_values:
+                node_values[p.name] = p.value
+            elif p.name in core_values:
+                core_values[p.name] = p.value
+        problems = self._problems(node_values, core_values)
+        if problems:
+            return result(False, "; ".join(problems))
+        if any(p.name in self._core_names or p.name == "strategy" for p in params):
+            try:
+                core = self._build(node_values["strategy"], core_values)
+                core.reset(self._last_soe)
+            except Exception as exc:  # noqa: BLE001 (a core that rejects the values)
+                return result(False, f"the strategy rejected the parameters: {exc}")
+            self.core = core
+        self._node_values, self._core_values = node_values, core_values
+        self.get_logger().info("parameters changed: " + ", ".join(f"{p.name}={p.value}" for p in params))
+        return result(True)
+
+    # -- the decision ---------------------------------------------------------------------------
+
+    def _on_demand(self, msg) -> None:
+        k = int(msg.step)
+        if self._last_step is None or k == 0 or k <= self._last_step:
+            self.core.reset(float(msg.soe))
+            self.counts["resets"] += 1
+        self._last_step = k
+        self._last_soe = float(msg.soe)
+        t0 = time.perf_counter()
+        try:
+            d = self.core.decide(k, float(msg.dt_s), float(msg.shaft_speed_radps), float(msg.shaft_torque_nm),
+                                 int(msg.gear), float(msg.soe), vehicle_speed_mps=float(msg.vehicle_speed_mps),
+                                 vehicle_accel_mps2=float(msg.vehicle_accel_mps2))
+            status = str(d.status)
+            torques = (float(d.engine_torque_nm), float(d.motor_torque_nm), float(d.brake_torque_nm))
+            if not all(math.isfinite(t) for t in torques):
+                raise ValueError(f"non-finite torque {torques}")
+        except Exception as exc:  # noqa: BLE001 (never leave the sim without an answer)
+            self.counts["errors"] += 1
+            if self.counts["errors"] <= 3:
+                self.get_logger().error(f"step {k}: strategy failed ({exc}); sending the fallback split")
+            d = self.core.fallback_split(float(msg.shaft_speed_radps), float(msg.shaft_torque_nm), int(msg.gear),
+                                         float(msg.soe))
+            status = "FALLBACK"
+            torques = tuple(0.0 if not math.isfinite(t) else float(t)
+                            for t in (d.engine_torque_nm, d.motor_torque_nm, d.brake_torque_nm))
+        self.decision_times_s.append(time.perf_counter() - t0)
+        out = self._split_cls()
+        out.header.stamp = msg.header.stamp
+        out.step = k
+        out.engine_on = bool(d.engine_on)
+        out.engine_torque_nm, out.motor_torque_nm, out.brake_torque_nm = torques
+        s = getattr(d, "equivalence_factor", float("nan"))
+        out.equivalence_factor = float(s) if s is not None else float("nan")
+        code = STATUS_CODES.get(status, 2)
+        out.status = code
+        self._pub.publish(out)
+        self.counts["demands"] += 1
+        self.counts[("ok", "saturated", "fallback")[code]] += 1
+        level = "WARN" if code == 2 else "OK"
+        if level != self._last_level or self.counts["demands"] % self._node_values["diagnostics_period_steps"] == 0:
+            self.publish_diagnostics(msg.header.stamp, level)
+
+    def decision_stats(self) -> dict[str, Any]:
+        """Decision compute time (the core's decide, in this process): p50/p99/max in us, count."""
+        return {"decisions": len(self.decision_times_s), **percentiles_us(self.decision_times_s)}
+
+    def publish_diagnostics(self, stamp_msg=None, level: str | None = None) -> None:
+        level = level or ("WARN" if self.counts["fallback"] else "OK")
+        self._last_level = level
+        stats = self.decision_stats()
+        values = {**self.counts, "strategy": self._node_values["strategy"],
+                  "decision_p50_us": stats["p50_us"], "decision_p99_us": stats["p99_us"]}
+        message = "fallback split sent" if level == "WARN" else "deciding"
+        self._diag.publish(diagnostic_array(stamp_msg if stamp_msg is not None else stamp(0.0),
+                                            "hev_ems: online EMS", self.get_name(), level, message, values))
+
+
+def _diagnostic_array_type():
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    return DiagnosticArray
+
+
+USAGE = """usage: hev-ems-node [--ros-args -p strategy:=adaptive -p vehicle:=default --params-file config/ems.yaml]
+
+The hev-ems online EMS node: subscribes /hev/demand, publishes /hev/torque_split and /diagnostics.
+DDS stays on this machine unless ROS_AUTOMATIC_DISCOVERY_RANGE / ROS_DOMAIN_ID are set."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console script ``hev-ems-node`` (accepts ``--ros-args``); spins until Ctrl-C."""
+    argv = list(sys.argv if argv is None else argv)
+    if any(a in ("-h", "--help") for a in argv[1:argv.index("--ros-args") if "--ros-args" in argv else None]):
+        print(USAGE)
+        return 0
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from .ros_env import ensure_local_dds
+    from .ros_util import make_executor
+
+    ensure_local_dds()
+    rclpy.init(args=argv)
+    node = None
+    try:
+        try:
+            node = EmsNode()
+        except Exception as exc:  # noqa: BLE001 (a bad parameter or vehicle: one line, exit 2)
+            print(f"hev-ems-node: error: {exc}", file=sys.stderr)
+            return 2
+        executor = make_executor(node.context)
+        executor.add_node(node)
+        while rclpy.ok(context=node.context):
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            stats = node.decision_stats()
+            node.get_logger().info(f"EMS done: {node.counts}, decision p50 {stats['p50_us']} us, "
+                                   f"p99 {stats['p99_us']} us")
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

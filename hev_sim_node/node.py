@@ -1,0 +1,463 @@
+"""SimNode: plays a drive cycle on the plant, asks the EMS for each step's split, applies it.
+
+Lockstep (default): publish ``/clock`` and demand k, wait for the TorqueSplit with ``step == k``
+(replies to other steps are ignored and counted), apply it to the plant (``Plant.step``), publish
+state k, advance. No reply within ``reply_timeout_s``: with ``fallback_policy`` ``rule`` the
+sim applies the charge-sustaining ``fallback_split`` (counted, FLAG_FALLBACK in the state,
+/diagnostics WARN); with ``abort`` the run ends there. Real time (``mode: realtime``): a steady
+timer at ``rate_hz``; each tick applies the reply to the previous demand if it came (else the
+fallback, counted) and publishes the next demand.
+
+Header stamps and /clock carry the simulation time (the cycle's time at the start of the step).
+The sim is the clock source: it does not take its own timing from /clock; ``use_sim_time`` on
+it only changes what its logger and recorder stamp. The run ends at the end of the cycle (or
+``max_steps``) with a summary (fuel, L/100 km, final SoE, fallbacks, saturations) logged and
+returned (``SimSummary``), and written as JSON to ``summary_path`` when set.
+
+Parameters: ``config/sim.yaml``; run alone: ``hev-sim-node --ros-args --params-file
+config/sim.yaml`` or ``ros2 run hev_sim_node sim_node``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from hev_ems_ros import ros_env
+from hev_ems_ros.errors import UserError
+from hev_ems_ros.plant import FALLBACK, SATURATION_FLAGS, Plant
+from hev_ems_ros.ros_util import declare_all, diagnostic_array, percentiles_us, stamp
+
+NODE_NAME = "hev_sim"
+MODES = ("lockstep", "realtime")
+FALLBACK_POLICIES = ("rule", "abort")
+
+SIM_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
+    "cycle": ("nedc", "drive cycle: bundled name or CSV file (time_s,speed_kmh[,gear])", None),
+    "vehicle": ("default", "vehicle: built-in name or YAML file", None),
+    "initial_soe": (0.5, "battery state of energy at the start [-]", (0.0, 1.0)),
+    "mode": ("lockstep", "lockstep (wait for each reply) or realtime (fixed rate, latest reply)", None),
+    "rate_hz": (10.0, "realtime mode: steps per second of wall time", (0.01, 100000.0)),
+    "reply_timeout_s": (1.0, "lockstep: wait this long for the reply to a demand, then fall back",
+                        (1e-4, 3600.0)),
+    "fallback_policy": ("rule", "no reply in time: rule (apply the charge-sustaining fallback split, "
+                                "counted, FLAG_FALLBACK) or abort (end the run)", None),
+    "max_steps": (0, "stop after this many steps (0: the whole cycle)", (0, 1_000_000_000)),
+    "wait_for_subscribers": (1, "before the first demand, wait until this many subscribers match "
+                                "/hev/demand (and an EMS publishes /hev/torque_split); 0: do not wait",
+                             (0, 1000)),
+    "start_timeout_s": (30.0, "give up when the subscribers do not appear within this time", (0.0, 3600.0)),
+    "diagnostics_period_steps": (100, "publish /diagnostics every this many steps (and on fallbacks)",
+                                 (1, 1_000_000)),
+    "record": ("", "MCAP file to record the run into ('' = none; `hev-ems run` records itself)", None),
+    "ems_params_json": ("{}", "EMS parameters to store in the recording (JSON), with `record`", None),
+    "summary_path": ("", "write the end-of-run summary here as JSON ('' = log only)", None),
+}
+
+
+@dataclass
+class SimSummary:
+    """End-of-run figures of the sim (also the ``hev_ems.summary`` metadata of a recording)."""
+
+    cycle: str
+    vehicle: str
+    mode: str
+    steps: int  # steps simulated
+    steps_total: int  # steps of the cycle (or max_steps)
+    complete: bool
+    interrupted: bool
+    aborted: bool
+    distance_km: float
+    fuel_g: float
+    fuel_l_per_100km: float
+    soe_initial: float
+    soe_final: float
+    fallbacks: int  # steps with no reply in time: the fallback split was applied
+    ignored_replies: int  # replies for other steps than the one awaited
+    ems_saturated: int  # replies with status SATURATED
+    ems_fallback_replies: int  # replies with status FALLBACK (the EMS's own fallback)
+    saturated_steps: int  # steps with a plant saturation flag (limits hit, demand unmet)
+    unmet_steps: int
+    wall_s: float
+    steps_per_s: float
+    roundtrip: dict[str, Any] = field(default_factory=dict)  # demand -> reply, us
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def describe(self) -> str:
+        return (f"{self.cycle}: {self.steps}/{self.steps_total} steps, fuel {self.fuel_g:.2f} g "
+                f"({self.fuel_l_per_100km:.3f} L/100 km), SoE {self.soe_initial:.4f} -> {self.soe_final:.4f}, "
+                f"fallbacks {self.fallbacks}, saturated steps {self.saturated_steps}, "
+                f"{self.steps_per_s:.0f} steps/s" + (" (interrupted)" if self.interrupted else "")
+                + (" (aborted)" if self.aborted else ""))
+
+
+def _default_fallback(vehicle) -> Callable:
+    from hev_ems_ros.strategies.adaptive import OnlineEms
+
+    return OnlineEms(vehicle).fallback_split
+
+
+class SimNode(Node):
+    """The simulator node. ``vehicle`` / ``cycle`` objects may be given (in-process use); else
+    they are loaded from the parameters. ``fallback``: ``f(w, T, gear, soe) -> Decision``."""
+
+    def __init__(self, *, context=None, vehicle=None, cycle=None, fallback: Callable | None = None,
+                 parameter_overrides: list[Parameter] | None = None, cli_args: list[str] | None = None,
+                 node_name: str = NODE_NAME) -> None:
+        super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, cli_args=cli_args)
+        self.p = declare_all(self, SIM_PARAMETERS)
+        self._check_params()
+        from hev_ems_ros.cycles import compute_demand, load_cycle
+        from hev_ems_ros.vehicle import load_vehicle
+
+        self.vehicle = vehicle if vehicle is not None else load_vehicle(self.p["vehicle"])
+        self.cycle = cycle if cycle is not None else load_cycle(self.p["cycle"])
+        self.demand = compute_demand(self.cycle, self.vehicle)
+        self.plant = Plant(self.vehicle)
+        self._fallback = fallback or _default_fallback(self.vehicle)
+        n = self.demand.steps
+        self.n_steps = min(n, self.p["max_steps"]) if self.p["max_steps"] > 0 else n
+        lo, hi = self.vehicle.battery.soe_limits
+        if not lo <= self.p["initial_soe"] <= hi:
+            raise UserError(f"initial_soe {self.p['initial_soe']} outside the battery's SoE window [{lo}, {hi}]")
+
+        from hev_ems_msgs.msg import PowertrainDemand, PowertrainState, TorqueSplit
+        from rosgraph_msgs.msg import Clock as ClockMsg
+
+        self._demand_cls, self._state_cls, self._clock_cls = PowertrainDemand, PowertrainState, ClockMsg
+        self._pub_demand = self.create_publisher(PowertrainDemand, ros_env.TOPIC_DEMAND, ros_env.qos_demand())
+        self._pub_state = self.create_publisher(PowertrainState, ros_env.TOPIC_STATE, ros_env.qos_state())
+        self._pub_clock = self.create_publisher(ClockMsg, ros_env.TOPIC_CLOCK, ros_env.qos_clock())
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self._pub_diag = self.create_publisher(DiagnosticArray, ros_env.TOPIC_DIAGNOSTICS, ros_env.qos_diagnostics())
+        self._sub = self.create_subscription(TorqueSplit, ros_env.TOPIC_TORQUE_SPLIT, self._on_reply,
+                                             ros_env.qos_torque_split())
+        # demand arrays as Python lists: fast scalar access per step
+        d = self.demand
+        self._t = d.time_s.tolist()
+        self._dt = d.dt_s.tolist()
+        self._v = d.speed_mps.tolist()
+        self._a = d.accel_mps2.tolist()
+        self._gear = [int(g) for g in d.gear]
+        self._w = d.shaft_speed_radps.tolist()
+        self._tq = d.shaft_torque_nm.tolist()
+        self.reset()
+
+    def _check_params(self) -> None:
+        if self.p["mode"] not in MODES:
+            raise UserError(f"sim parameter mode: {self.p['mode']!r} unknown (choose from {', '.join(MODES)})")
+        if self.p["fallback_policy"] not in FALLBACK_POLICIES:
+            raise UserError(f"sim parameter fallback_policy: {self.p['fallback_policy']!r} unknown "
+                            f"(choose from {', '.join(FALLBACK_POLICIES)})")
+
+    def reset(self) -> None:
+        self.k = 0
+        self.soe = float(self.p["initial_soe"])
+        self.fuel_total_g = 0.0
+        self.distance_m = 0.0
+        self._waiting: int | None = None
+        self._reply = None
+        self._latest = None
+        self._sent_at = 0.0
+        self.roundtrip_s: list[float] = []
+        self.counts = {"fallbacks": 0, "ignored_replies": 0, "ems_saturated": 0, "ems_fallback_replies": 0,
+                       "saturated_steps": 0, "unmet_steps": 0}
+        self.aborted = False
+        self.interrupted = False
+        self._wall0 = None
+        self._wall1 = None
+        self.done = False
+
+    # -- messages -------------------------------------------------------------------------------
+
+    def _on_reply(self, msg) -> None:
+        if self._waiting is not None and msg.step == self._waiting and self._reply is None:
+            self._reply = msg
+            self.roundtrip_s.append(time.perf_counter() - self._sent_at)
+        else:
+            self.counts["ignored_replies"] += 1
+        self._latest = msg
+
+    def publish_demand(self, k: int) -> None:
+        """/clock and demand k (SoE measured at the start of the step)."""
+        st = stamp(self._t[k])
+        clock = self._clock_cls()
+        clock.clock = st
+        self._pub_clock.publish(clock)
+        m = self._demand_cls()
+        m.header.stamp = st
+        m.step = k
+        m.dt_s = self._dt[k]
+        m.vehicle_speed_mps = self._v[k]
+        m.vehicle_accel_mps2 = self._a[k]
+        m.gear = self._gear[k]
+        m.shaft_speed_radps = self._w[k]
+        m.shaft_torque_nm = self._tq[k]
+        m.soe = self.soe
+        self._waiting = k
+        self._reply = None
+        self._sent_at = time.perf_counter()
+        self._pub_demand.publish(m)
+
+    def apply(self, k: int, reply) -> bool:
+        """Apply the reply to step k (None: the fallback), publish state k, advance. False when the
+        run must stop (abort policy)."""
+        flags_extra = 0
+        if reply is None:
+            if self.p["fallback_policy"] == "abort":
+                self.aborted = True
+                self.get_logger().error(f"step {k}: no EMS reply within {self.p['reply_timeout_s']} s; aborting")
+                return False
+            self.counts["fallbacks"] += 1
+            d = self._fallback(self._w[k], self._tq[k], self._gear[k], self.soe)
+            on, ti, te, tb = bool(d.engine_on), float(d.engine_torque_nm), float(d.motor_torque_nm), \
+                float(d.brake_torque_nm)
+            flags_extra = FALLBACK
+            if self.counts["fallbacks"] <= 3:
+                self.get_logger().warning(f"step {k}: no EMS reply in time, fallback split applied")
+        else:
+            on, ti, te, tb = bool(reply.engine_on), reply.engine_torque_nm, reply.motor_torque_nm, reply.brake_torque_nm
+            if not (math.isfinite(ti) and math.isfinite(te) and math.isfinite(tb)):
+                return self.apply(k, None)
+            if reply.status == 1:
+                self.counts["ems_saturated"] += 1
+            elif reply.status == 2:
+                self.counts["ems_fallback_replies"] += 1
+        out = self.plant.step_values(self._w[k], self._tq[k], self._gear[k], self._dt[k], self.soe, on, ti, te, tb)
+        flags = int(out.flags) | flags_extra
+        if flags & SATURATION_FLAGS:
+            self.counts["saturated_steps"] += 1
+        if not out.demand_met:
+            self.counts["unmet_steps"] += 1
+        self.fuel_total_g += out.fuel_rate_gps * self._dt[k]
+        self.distance_m += self._v[k] * self._dt[k]
+        s = self._state_cls()
+        s.header.stamp = stamp(self._t[k])
+        s.step = k
+        s.soe = out.soe
+        s.fuel_rate_gps = out.fuel_rate_gps
+        s.fuel_total_g = self.fuel_total_g
+        s.battery_current_a = out.battery_current_a
+        s.battery_power_w = out.battery_power_w
+        s.engine_on = bool(out.engine_on)
+        s.engine_speed_radps = out.engine_speed_radps
+        s.engine_torque_nm = out.engine_torque_nm
+        s.motor_torque_nm = out.motor_torque_nm
+        s.brake_torque_nm = out.brake_torque_nm
+        s.demand_met = bool(out.demand_met)
+        s.flags = flags & 0xFF
+        self._pub_state.publish(s)
+        self.soe = float(out.soe)
+        self.k = k + 1
+        self._waiting = None
+        if flags_extra or (k + 1) % self.p["diagnostics_period_steps"] == 0:
+            self.publish_diagnostics("WARN" if flags_extra else None)
+        return True
+
+    def publish_diagnostics(self, level: str | None = None) -> None:
+        level = level or ("WARN" if self.counts["fallbacks"] else "OK")
+        msg = "fallback split applied (no EMS reply in time)" if self.counts["fallbacks"] else "running"
+        values = {"step": self.k, "steps_total": self.n_steps, "soe": self.soe, "fuel_total_g": self.fuel_total_g,
+                  **self.counts}
+        t = self._t[min(self.k, len(self._t) - 1)]
+        self._pub_diag.publish(diagnostic_array(stamp(t), "hev_sim: closed-loop simulator", self.get_name(),
+                                                level, msg, values))
+
+    # -- running --------------------------------------------------------------------------------
+
+    def wait_for_peers(self, executor) -> None:
+        """Wait until ``wait_for_subscribers`` subscribers match /hev/demand and an EMS publishes
+        /hev/torque_split (cross-process discovery takes 0.1-0.3 s: no first message is lost)."""
+        need = self.p["wait_for_subscribers"]
+        if need <= 0:
+            return
+        deadline = time.monotonic() + self.p["start_timeout_s"]
+        while (self._pub_demand.get_subscription_count() < need
+               or self.count_publishers(ros_env.TOPIC_TORQUE_SPLIT) < 1):
+            if time.monotonic() > deadline:
+                raise UserError(f"no EMS found: {self._pub_demand.get_subscription_count()} of {need} subscriber(s) "
+                                f"on {ros_env.TOPIC_DEMAND} after {self.p['start_timeout_s']} s (is hev-ems-node "
+                                f"running with the same ROS_DOMAIN_ID={_domain()}?)")
+            executor.spin_once(timeout_sec=0.02)
+
+    def run(self, executor, *, wait: bool = True) -> SimSummary:
+        """Run the whole cycle on ``executor`` (which must hold this node and, in-process, the EMS).
+        Ctrl-C ends the run early (``interrupted``); the summary is returned either way."""
+        try:
+            if wait:
+                self.wait_for_peers(executor)
+            self._wall0 = time.perf_counter()
+            if self.p["mode"] == "lockstep":
+                self._run_lockstep(executor)
+            else:
+                self._run_realtime(executor)
+        except KeyboardInterrupt:
+            self.interrupted = True
+        finally:
+            self._wall1 = time.perf_counter()
+            self.done = True
+        summary = self.summary()
+        try:
+            self.publish_diagnostics()
+        except Exception:  # noqa: BLE001 (context already shut down by Ctrl-C)
+            pass
+        self.get_logger().info("run finished: " + summary.describe())
+        if self.p["summary_path"]:
+            Path(self.p["summary_path"]).write_text(json.dumps(summary.to_dict(), indent=2))
+        return summary
+
+    def _run_lockstep(self, executor) -> None:
+        timeout = self.p["reply_timeout_s"]
+        spin = executor.spin_once
+        ctx = self.context
+        for k in range(self.n_steps):
+            self.publish_demand(k)
+            deadline = time.monotonic() + timeout
+            while self._reply is None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0.0 or not ctx.ok():
+                    break
+                spin(timeout_sec=min(remaining, 0.1))
+            if not ctx.ok():
+                self.interrupted = True
+                return
+            if not self.apply(k, self._reply):
+                return
+
+    def _run_realtime(self, executor) -> None:
+        period = 1.0 / self.p["rate_hz"]
+        state = {"k": 0}
+
+        def tick() -> None:
+            k = state["k"]
+            if k > 0:
+                reply = self._reply if self._reply is not None and self._reply.step == k - 1 else None
+                if not self.apply(k - 1, reply):
+                    self.done = True
+                    timer.cancel()
+                    return
+            if k >= self.n_steps:
+                self.done = True
+                timer.cancel()
+                return
+            self.publish_demand(k)
+            state["k"] = k + 1
+
+        timer = self.create_timer(period, tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        try:
+            while not self.done and self.context.ok():
+                executor.spin_once(timeout_sec=min(period, 0.1))
+        finally:
+            timer.cancel()
+            self.destroy_timer(timer)
+        if not self.context.ok():
+            self.interrupted = True
+
+    def summary(self) -> SimSummary:
+        wall = (self._wall1 or time.perf_counter()) - (self._wall0 or time.perf_counter())
+        from hev_ems_ros.evaluate import litres_per_100km
+
+        return SimSummary(
+            cycle=self.cycle.name, vehicle=self.vehicle.name, mode=self.p["mode"], steps=self.k,
+            steps_total=self.n_steps, complete=self.k == self.n_steps, interrupted=self.interrupted,
+            aborted=self.aborted, distance_km=self.distance_m / 1000.0, fuel_g=self.fuel_total_g,
+            fuel_l_per_100km=litres_per_100km(self.fuel_total_g, self.vehicle, self.distance_m),
+            soe_initial=float(self.p["initial_soe"]), soe_final=self.soe, **self.counts, wall_s=wall,
+            steps_per_s=self.k / wall if wall > 0 else 0.0, roundtrip=percentiles_us(self.roundtrip_s))
+
+    def wait_delivered(self, timeout_s: float = 2.0) -> None:
+        """Before exiting a process: wait until reliable subscribers acknowledged everything."""
+        from rclpy.duration import Duration
+
+        for pub in (self._pub_demand, self._pub_state, self._pub_diag):
+            try:
+                pub.wait_for_all_acked(Duration(seconds=timeout_s))
+            except Exception:  # noqa: BLE001 (best effort)
+                pass
+
+
+def _domain() -> str:
+    import os
+
+    return os.environ.get("ROS_DOMAIN_ID", "0")
+
+
+USAGE = """usage: hev-sim-node [--ros-args -p cycle:=nedc -p vehicle:=default --params-file config/sim.yaml]
+
+The hev-ems closed-loop simulator: plays a cycle, publishes /clock, /hev/demand, /hev/state and
+/diagnostics, applies each /hev/torque_split to the plant, ends at the end of the cycle with a
+summary. With -p record:=FILE.mcap it records the run (self-contained, `hev-ems check FILE`).
+DDS stays on this machine unless ROS_AUTOMATIC_DISCOVERY_RANGE / ROS_DOMAIN_ID are set."""
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console script ``hev-sim-node``: runs one cycle, then exits (0 complete, 1 aborted/interrupted)."""
+    argv = list(sys.argv if argv is None else argv)
+    head = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    if any(a in ("-h", "--help") for a in head):
+        print(USAGE)
+        return 0
+    import rclpy
+
+    from hev_ems_ros.ros_env import ensure_local_dds
+    from hev_ems_ros.ros_util import make_executor
+
+    ensure_local_dds()
+    rclpy.init(args=argv)
+    node = recorder = bag = None
+    code = 1
+    try:
+        node = SimNode()
+        executor = make_executor(node.context)
+        executor.add_node(node)
+        if node.p["record"]:
+            from hev_ems_ros.bag import BagWriter
+            from hev_ems_ros.vehicle import vehicle_files
+
+            from .recorder import Recorder
+
+            bag = BagWriter(node.p["record"])
+            bag.write_run_info(vehicle_files(node.vehicle), Path(node.cycle.source).read_bytes(),
+                               json.loads(node.p["ems_params_json"] or "{}"), cycle_name=node.cycle.name,
+                               vehicle_name=node.vehicle.name,
+                               extra={"soe0": node.p["initial_soe"], "steps": node.n_steps})
+            recorder = Recorder(bag, context=node.context)
+            executor.add_node(recorder)
+        summary = node.run(executor)
+        node.wait_delivered()
+        if recorder is not None:
+            end = time.monotonic() + 0.5
+            while time.monotonic() < end and node.context.ok():
+                executor.spin_once(timeout_sec=0.02)
+            bag.add_metadata("hev_ems.summary", {"json": json.dumps(summary.to_dict())})
+        code = 0 if summary.complete else 1
+    except UserError as exc:
+        print(f"hev-sim-node: error: {exc}", file=sys.stderr)
+        code = 2
+    except KeyboardInterrupt:
+        code = 130
+    finally:
+        if bag is not None:
+            bag.close()
+        for n in (recorder, node):
+            if n is not None:
+                n.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

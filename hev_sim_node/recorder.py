@@ -1,0 +1,45 @@
+"""Recorder: raw (still CDR-serialized) subscriptions handing the bytes to ``BagWriter.write``.
+
+Like ``ros2 bag record``: log time = receive time on the node's clock (wall time unless the
+node runs with ``use_sim_time``); headers carry the simulation time. Topics are ours
+(``ros_env.TOPICS``); QoS as ``ros_env`` declares them.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from rclpy.node import Node
+
+from hev_ems_ros import ros_env
+from hev_ems_ros.bag import BagWriter
+
+DEFAULT_TOPICS = (ros_env.TOPIC_DEMAND, ros_env.TOPIC_TORQUE_SPLIT, ros_env.TOPIC_STATE,
+                  ros_env.TOPIC_DIAGNOSTICS)
+
+
+class Recorder(Node):
+    """Records ``topics`` into ``bag`` (an open BagWriter; the caller closes it)."""
+
+    def __init__(self, bag: BagWriter, topics: Iterable[str] = DEFAULT_TOPICS, *, context=None,
+                 node_name: str = "hev_recorder") -> None:
+        super().__init__(node_name, context=context, start_parameter_services=False)
+        self.bag = bag
+        self.topics = tuple(topics)
+        self.counts = dict.fromkeys(self.topics, 0)
+        clock = self.get_clock()
+        self._subs = []
+        for topic in self.topics:
+            type_name = ros_env.topic_type(topic)
+            bag.add_topic(topic, type_name)
+            cls = ros_env.message_class(type_name)
+
+            def callback(data: bytes, topic=topic, type_name=type_name) -> None:
+                bag.write(topic, type_name, data, clock.now().nanoseconds)
+                self.counts[topic] += 1
+
+            self._subs.append(self.create_subscription(cls, topic, callback, ros_env.qos_profile(topic),
+                                                       raw=True))
+
+    def matched(self, topic: str) -> int:
+        """Publishers on ``topic`` seen in the graph."""
+        return self.count_publishers(topic)
