@@ -25,9 +25,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hev_ems_ros.cycles import compute_demand, load_cycle  # noqa: E402
-from hev_ems_ros.strategies import dp  # noqa: E402
-from hev_ems_ros.vehicle import load_vehicle  # noqa: E402
+from hev_ems_ros.cycles import compute_demand, load_cycle
+from hev_ems_ros.strategies import dp
+from hev_ems_ros.vehicle import load_vehicle
 
 INSIGHT = ROOT / ".." / "shared" / "vehicles" / "vehicle_insight.yaml"
 
@@ -106,7 +106,7 @@ def main() -> int:
     print(f"{'vehicle':20s} {'cycle':22s} {'on/off':6s} {'ctrl':>5s} {'backward':>9s} {'forward':>8s} {'total':>7s} "
           f"{'numpy MB':>8s} {'fuel g':>8s} {'L/100km':>8s} {'SoE end':>8s}")
     for r in runs:
-        print(f"{r['vehicle']:20s} {r['cycle']:22s} {str(r['engine_onoff']):6s} {r['controls_per_step']:5.1f} "
+        print(f"{r['vehicle']:20s} {r['cycle']:22s} {r['engine_onoff']!s:6s} {r['controls_per_step']:5.1f} "
               f"{r['backward_s']:9.3f} {r['forward_s']:8.4f} {r['total_s']:7.3f} {r['numpy_peak_mb']:8.1f} "
               f"{r['fuel_g']:8.2f} {r['fuel_l_per_100km']:8.4f} {r['soe_final']:8.5f}")
     print(f"peak RSS of this process: {report['peak_rss_mb']:.0f} MB")

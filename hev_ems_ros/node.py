@@ -26,7 +26,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from . import ros_env
-from .ros_util import declare_all, diagnostic_array, percentiles_us, result, stamp
+from .ros_util import declare_all, descriptor, diagnostic_array, percentiles_us, result, stamp
 
 NODE_NAME = "hev_ems"
 STRATEGIES = ("adaptive", "fixed", "plan")
@@ -48,6 +48,26 @@ def default_core_factory():
     return OnlineEms
 
 
+def import_core(path: str):
+    """``module:Class`` -> the class ("" -> OnlineEms). A strategy with OnlineEms's interface."""
+    if not path:
+        return default_core_factory()
+    import importlib
+
+    module, _, name = path.partition(":")
+    if not module or not name:
+        raise ValueError(f"core_class {path!r}: expected module:Class")
+    obj = importlib.import_module(module)
+    for part in name.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def core_path(factory) -> str:
+    """The ``module:Class`` of a class (for a node in another process)."""
+    return f"{factory.__module__}:{factory.__qualname__}"
+
+
 class EmsNode(Node):
     """The EMS node. ``vehicle``: a Vehicle (in-process) or None (loaded from the ``vehicle``
     parameter). ``core_factory``: a class with OnlineEms's interface (tests inject one).
@@ -58,14 +78,14 @@ class EmsNode(Node):
                  node_name: str = NODE_NAME) -> None:
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides,
                          cli_args=cli_args)
-        self._factory = core_factory or default_core_factory()
+        self.declare_parameter("vehicle", "default", descriptor(
+            "vehicle", "default", "vehicle: built-in name or YAML file (read at start)", read_only=True))
+        self.declare_parameter("core_class", "", descriptor(
+            "core_class", "", "strategy class module:Class with OnlineEms's interface ('' = "
+            "hev_ems_ros.strategies.adaptive.OnlineEms)", read_only=True))
+        self._factory = core_factory or import_core(self.get_parameter("core_class").value)
         core_spec: Mapping[str, tuple] = getattr(self._factory, "PARAMETERS", {})
         self._core_names = tuple(core_spec)
-        from .ros_util import descriptor
-
-        vehicle_default = "default"
-        self.declare_parameter("vehicle", vehicle_default, descriptor(
-            "vehicle", vehicle_default, "vehicle: built-in name or YAML file (read at start)", read_only=True))
         self._node_values = declare_all(self, NODE_PARAMETERS)
         self._core_values = declare_all(self, {k: tuple(v) for k, v in core_spec.items()})
         if vehicle is None:
@@ -122,8 +142,8 @@ class EmsNode(Node):
     def _on_set_parameters(self, params: list[Parameter]):
         node_values, core_values = dict(self._node_values), dict(self._core_values)
         for p in params:
-            if p.name == "vehicle":
-                return result(False, "vehicle is read-only (restart the node to change it)")
+            if p.name in ("vehicle", "core_class"):
+                return result(False, f"{p.name} is read-only (restart the node to change it)")
             if p.name in node_values:
                 node_values[p.name] = p.value
             elif p.name in core_values:
@@ -188,7 +208,8 @@ class EmsNode(Node):
 
     def decision_stats(self) -> dict[str, Any]:
         """Decision compute time (the core's decide, in this process): p50/p99/max in us, count."""
-        return {"decisions": len(self.decision_times_s), **percentiles_us(self.decision_times_s)}
+        return {"decisions": len(self.decision_times_s), "total_s": float(sum(self.decision_times_s)),
+                **percentiles_us(self.decision_times_s)}
 
     def publish_diagnostics(self, stamp_msg=None, level: str | None = None) -> None:
         level = level or ("WARN" if self.counts["fallback"] else "OK")

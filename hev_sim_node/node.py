@@ -61,6 +61,8 @@ SIM_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
     "record": ("", "MCAP file to record the run into ('' = none; `hev-ems run` records itself)", None),
     "ems_params_json": ("{}", "EMS parameters to store in the recording (JSON), with `record`", None),
     "summary_path": ("", "write the end-of-run summary here as JSON ('' = log only)", None),
+    "core_class": ("", "strategy class module:Class whose fallback_split the sim applies ('' = OnlineEms)",
+                   None),
 }
 
 
@@ -102,10 +104,11 @@ class SimSummary:
                 + (" (aborted)" if self.aborted else ""))
 
 
-def _default_fallback(vehicle) -> Callable:
-    from hev_ems_ros.strategies.adaptive import OnlineEms
+def _default_fallback(vehicle, core_class: str = "") -> Callable:
+    """``fallback_split`` of the EMS core (``core_class`` module:Class, '' = OnlineEms)."""
+    from hev_ems_ros.node import import_core
 
-    return OnlineEms(vehicle).fallback_split
+    return import_core(core_class)(vehicle).fallback_split
 
 
 class SimNode(Node):
@@ -125,7 +128,7 @@ class SimNode(Node):
         self.cycle = cycle if cycle is not None else load_cycle(self.p["cycle"])
         self.demand = compute_demand(self.cycle, self.vehicle)
         self.plant = Plant(self.vehicle)
-        self._fallback = fallback or _default_fallback(self.vehicle)
+        self._fallback = fallback or _default_fallback(self.vehicle, self.p["core_class"])
         n = self.demand.steps
         self.n_steps = min(n, self.p["max_steps"]) if self.p["max_steps"] > 0 else n
         lo, hi = self.vehicle.battery.soe_limits

@@ -1,5 +1,6 @@
 """Recorder: raw (still CDR-serialized) subscriptions handing the bytes to ``BagWriter.write``.
 
+Subscriptions keep every sample (KEEP_ALL, same reliability and durability as the topic).
 Like ``ros2 bag record``: log time = receive time on the node's clock (wall time unless the
 node runs with ``use_sim_time``); headers carry the simulation time. Topics are ours
 (``ros_env.TOPICS``); QoS as ``ros_env`` declares them.
@@ -15,6 +16,16 @@ from hev_ems_ros.bag import BagWriter
 
 DEFAULT_TOPICS = (ros_env.TOPIC_DEMAND, ros_env.TOPIC_TORQUE_SPLIT, ros_env.TOPIC_STATE,
                   ros_env.TOPIC_DIAGNOSTICS)
+
+
+def _recording_qos(topic: str):
+    """The topic's QoS with KEEP_ALL history: a recorder that falls behind for a moment (another
+    process publishing at thousands of steps/s) must not lose samples to a depth-10 queue."""
+    from rclpy.qos import HistoryPolicy
+
+    qos = ros_env.qos_profile(topic)
+    qos.history = HistoryPolicy.KEEP_ALL
+    return qos
 
 
 class Recorder(Node):
@@ -37,8 +48,7 @@ class Recorder(Node):
                 bag.write(topic, type_name, data, clock.now().nanoseconds)
                 self.counts[topic] += 1
 
-            self._subs.append(self.create_subscription(cls, topic, callback, ros_env.qos_profile(topic),
-                                                       raw=True))
+            self._subs.append(self.create_subscription(cls, topic, callback, _recording_qos(topic), raw=True))
 
     def matched(self, topic: str) -> int:
         """Publishers on ``topic`` seen in the graph."""

@@ -69,7 +69,7 @@ def test_dp_matches_brute_force(vehicle, scale, speeds, soe0, onoff):
     # never beat the enumeration (same controls, same constraints): that side is tight.
     veh = small_battery(vehicle, scale)
     demand = demand_of(veh, speeds)
-    kw = dict(n_torque=4, n_brake=2, map_knots=False)
+    kw = {"n_torque": 4, "n_brake": 2, "map_knots": False}
     table = dp.candidate_controls(veh, demand, onoff, **kw)
     best = brute_force(veh, demand, table, soe0)
     assert np.isfinite(best)
@@ -91,7 +91,7 @@ def test_coarse_soe_grid_stays_feasible(vehicle, onoff):
     # optimum at this grid, but feasible and never better than the enumeration).
     veh = small_battery(vehicle, 50)
     demand = demand_of(veh, [0, 0, 5, 15, 25, 30, 30])
-    kw = dict(n_torque=4, n_brake=2, map_knots=False)
+    kw = {"n_torque": 4, "n_brake": 2, "map_knots": False}
     best = brute_force(veh, demand, dp.candidate_controls(veh, demand, onoff, **kw), 0.5)
     for n in (7, 13, 25):
         res = dp.solve_dp(veh, demand, engine_onoff=onoff, n_soe=n, progress=False, **kw)

@@ -30,8 +30,14 @@ battery's ``soe_limits`` at every step, and the final SoE >= the initial SoE.
   cost-to-go; then the controls are re-simulated on :class:`hev_ems_ros.plant.Plant`; that result is
   the reported one (a step with unmet demand makes it infeasible).
 
-The kernels are compiled with numba (``cache=True``; the first call on a fresh machine compiles them
-in a few seconds, reported in ``info['compile_s']`` of that call).
+Speed: the controls' fuel and battery power are SoE-independent and computed once per step
+(numpy); the backward pass over (SoE node, control) is a numba kernel, parallel over SoE nodes
+(``cache=True``: ~5 s JIT compile on an empty cache, ~0.3 s to load it afterwards, reported as
+``info['compile_s']`` of the first call in a process and kept out of the solve times). NEDC,
+2000 SoE points, on/off: ~0.25 s backward, ~1 ms forward on 2 cores (bench/bench_dp.py).
+The torque grid adds the kinks of the maps (``map_knots``): at a fixed speed the fuel map is
+piecewise linear in T_i and the machine map piecewise smooth in T_e, so a step's optimum often
+sits on a map node; with them 11 uniform points are as good as ~100 without.
 """
 from __future__ import annotations
 
@@ -45,6 +51,7 @@ import numpy as np
 from ..errors import InfeasibleError, UserError
 from ..evaluate import evaluate
 from ..plant import Controls, torque_tolerance_nm
+from ..vehicle.maps import interp_scalar
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
 
@@ -260,15 +267,12 @@ def _ctg(j_next, m_next, b_next, jb_next, lo, ds, s):
     """Cost-to-go at SoE s: linear on the grid, between (b, J(b)) and node m below node m, inf below b."""
     if s < b_next - 1e-12:
         return np.inf
-    if s < b_next:
-        s = b_next
+    s = max(s, b_next)
     n = j_next.size
     x = (s - lo) / ds
     j = int(x)
-    if j > n - 2:
-        j = n - 2
-    if j < 0:
-        j = 0
+    j = min(j, n - 2)
+    j = max(j, 0)
     if j >= m_next:
         f = x - j
         return j_next[j] + (j_next[j + 1] - j_next[j]) * f
@@ -296,8 +300,7 @@ def _best_at(soe, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min,
         if p > p_hi or p < p_lo:
             continue
         s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
-        if s2 > smax:
-            smax = s2
+        smax = max(smax, s2)
         c = fuel[u] + _ctg(j_next, m_next, b_next, jb_next, lo, ds, s2)
         if c < best:
             best = c
@@ -329,13 +332,11 @@ def _backward_step(fuel, power, cnt, dt, grid_ocv, grid_rd, grid_rc, tab_soc, ta
             s2 = soe - p * gain / (ocv + math.sqrt(max(ocv2 - (four_rd if p > 0 else four_rc) * p, 0.0)))
             if lo - 1e-12 <= s2 <= hi + 1e-12:
                 s2 = min(max(s2, lo), hi)
-            if s2 > smax:
-                smax = s2
+            smax = max(smax, s2)
             if s2 < b_next - 1e-12:
                 continue
             c = fuel[u] + _ctg(j_next, m_next, b_next, jb_next, lo, ds, s2)
-            if c < best:
-                best = c
+            best = min(best, c)
         j_out[j] = best
         smax_out[j] = smax
 
@@ -450,9 +451,9 @@ def solve_dp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = T
     v_min, v_max, e_max = float(bat.voltage_min_v), float(bat.voltage_max_v), float(bat.energy_j)
     ds = (hi - lo) / (n_soe - 1)
     grid = lo + np.arange(n_soe) * ds
-    grid_ocv = np.array([_interp_py(soc_l, ocv_l, s) for s in grid])
-    grid_rd = np.array([_interp_py(soc_l, rd_l, s) for s in grid])
-    grid_rc = np.array([_interp_py(soc_l, rc_l, s) for s in grid])
+    grid_ocv = np.array([interp_scalar(soc_l, ocv_l, s) for s in grid])
+    grid_rd = np.array([interp_scalar(soc_l, rd_l, s) for s in grid])
+    grid_rc = np.array([interp_scalar(soc_l, rc_l, s) for s in grid])
     battery_args = (tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max)
 
     j_all = np.empty((n_steps + 1, n_soe))
@@ -526,14 +527,8 @@ def solve_dp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = T
     return StrategyResult(method="dp", controls=controls, cpu_s=cpu_s, engine_onoff=engine_onoff, info=info)
 
 
-def _interp_py(xs: list[float], ys: list[float], x: float) -> float:
-    from ..vehicle.maps import interp_scalar
-
-    return interp_scalar(xs, ys, x)
-
-
 def _first_node_at_or_above(s: float, lo: float, ds: float, n: int) -> int:
-    m = max(int(math.ceil((s - lo) / ds - 1e-9)), 0)
+    m = max(math.ceil((s - lo) / ds - 1e-9), 0)
     while m > 0 and lo + (m - 1) * ds >= s:
         m -= 1
     while m < n and lo + m * ds < s:
@@ -545,7 +540,7 @@ def _no_path_error(vehicle: Vehicle, demand, table: ControlTable, k: int, b_next
                    hi: float) -> InfeasibleError:
     bat = vehicle.battery
     p = table.battery_power_w[k][table.valid[k]]
-    p_min, p_max = bat.power_limits_w(hi)
+    p_max = bat.power_limits_w(hi)[1]
     t = float(demand.time_s[k])
     if p.min() > p_max and not np.any(table.engine_on[k][table.valid[k]]):
         why = (f"every control needs at least {p.min():.0f} W from the battery, beyond its discharge "
