@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.hev-ems-installed
 
-.PHONY: setup run test bench clean
+.PHONY: setup run test bench reproduce clean
 
 setup: $(STAMP) ros
 
@@ -28,3 +28,9 @@ test: $(STAMP) $(ROS_STAMP)
 
 clean:
 	rm -rf build $(VENV)
+
+bench: $(STAMP) $(ROS_STAMP)
+	$(PY) bench/run_all.py
+
+reproduce: $(STAMP)
+	$(VENV)/bin/hev-ems reproduce --out docs

@@ -104,6 +104,7 @@ def run_closed_loop(cycle="nedc", vehicle=None, bag_path: str | os.PathLike | No
     keep their defaults); ``strategy``: adaptive | fixed | plan. ``max_steps`` > 0 stops early.
     ``core_factory``/``plan``: in-process only (a class with OnlineEms's interface; a plan)."""
     cyc, veh = _resolve(cycle, vehicle)
+    validate_ems_params(strategy, ems_params or {}, core_factory)
     ros_env.ensure_local_dds()
     bag = BagWriter(bag_path) if bag_path is not None else None
     try:
@@ -117,6 +118,39 @@ def run_closed_loop(cycle="nedc", vehicle=None, bag_path: str | os.PathLike | No
     finally:
         if bag is not None:
             bag.close()
+
+
+def validate_ems_params(strategy: str, ems_params: dict[str, Any], core_factory=None) -> None:
+    """UserError naming unknown EMS parameters, bad values or an unknown strategy (before any
+    node starts: rclpy would silently ignore an override of an undeclared name)."""
+    from .node import STRATEGIES, default_core_factory
+
+    if strategy not in STRATEGIES:
+        raise UserError(f"strategy {strategy!r} unknown (choose from {', '.join(STRATEGIES)})")
+    try:
+        factory = core_factory or default_core_factory()
+    except ImportError as exc:
+        raise UserError(f"the online EMS strategy is not available: {exc}") from None
+    spec = getattr(factory, "PARAMETERS", {})
+    unknown = [k for k in ems_params if k not in spec]
+    if unknown:
+        raise UserError(f"unknown EMS parameter(s) {', '.join(unknown)}; known: {', '.join(spec) or 'none'}")
+    problems = []
+    for name, value in ems_params.items():
+        default, _, bounds = spec[name]
+        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = ems_params[name] = float(value)
+        if type(value) is not type(default):
+            problems.append(f"{name}: expected {type(default).__name__}, got {value!r}")
+        elif bounds is not None and isinstance(value, (int, float)) and not bounds[0] <= value <= bounds[1]:
+            problems.append(f"{name}: {value} outside [{bounds[0]}, {bounds[1]}]")
+    validate = getattr(factory, "validate_params", None)
+    if not problems and validate is not None:
+        merged = {k: v[0] for k, v in spec.items()}
+        merged.update(ems_params)
+        problems = list(validate(merged))
+    if problems:
+        raise UserError("EMS parameters: " + "; ".join(problems))
 
 
 def _topics(record_clock: bool) -> tuple[str, ...]:
