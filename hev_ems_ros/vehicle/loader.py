@@ -43,15 +43,21 @@ Tables = dict[str, np.ndarray]
 # small readers with precise errors
 
 
-def read_table(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()) -> Tables:
-    """Read a CSV long table; return the named columns as float arrays (extra columns ignored)."""
+def read_text(path: Path) -> str:
+    """A text file's content, or an InputFileError naming the file and why it cannot be read."""
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        return Path(path).read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise InputFileError(path, "file not found") from None
+    except IsADirectoryError:
+        raise InputFileError(path, "is a directory, not a file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise InputFileError(path, f"cannot read: {exc}") from None
-    return parse_table(text, path, columns, optional)
+
+
+def read_table(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] = ()) -> Tables:
+    """Read a CSV long table; return the named columns as float arrays (extra columns ignored)."""
+    return parse_table(read_text(path), path, columns, optional)
 
 
 def parse_table(text: str, path: Path | str, columns: tuple[str, ...], optional: tuple[str, ...] = ()) -> Tables:
@@ -300,7 +306,10 @@ def _battery(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Batte
     # A parametric battery supplies defaults for these; a table-based one must give them.
     defaults = _Section({k: built[k] for k in ("module_voltage_limits_v", "soe_limits", "modules_in_series",
                                                "capacity_ah") if k in built}, "battery", yaml_path)
-    pick = lambda key: sec if sec.has(key) or not defaults.has(key) else defaults  # noqa: E731
+
+    def pick(key: str) -> _Section:
+        return sec if sec.has(key) or not defaults.has(key) else defaults
+
     lo_v, hi_v = pick("module_voltage_limits_v").numbers("module_voltage_limits_v", 2)
     lo_s, hi_s = pick("soe_limits").numbers("soe_limits", 2)
     if not 0 < lo_v < hi_v:
@@ -393,12 +402,7 @@ def load_vehicle(spec: str | Path | None = None) -> Vehicle:
         if not builtin.exists():
             raise UserError(f"unknown vehicle {str(spec)!r}: give a YAML file or one of {', '.join(builtin_vehicle_names())}")
         path = builtin
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read: {exc}") from None
+    text = read_text(path)
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

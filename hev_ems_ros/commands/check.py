@@ -1,0 +1,41 @@
+"""``hev-ems check BAG``: a recorded run against the offline optimum (PMP, convex, DP); no ROS needed."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .solve import parse_methods
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "check", help="check a recorded run against the offline optimum (needs only the bag)",
+        description="Rebuild vehicle and cycle from the bag, score the recorded run on the plant (and re-simulate "
+        "its commands to confirm), solve the same demand offline with PMP, convex and DP, and report the EMS's "
+        "gap to DP in charge-corrected fuel.")
+    p.add_argument("bag", type=Path, help="MCAP file written by hev-ems run (or hev-sim-node -p record:=...)")
+    p.add_argument("--method", default="all", help="offline methods: pmp, cvx, dp, all or a comma list")
+    p.add_argument("--json", action="store_true", help="print JSON (DESIGN.md: solve's fields + ems, gap_to_dp_pct)")
+    p.add_argument("--plot", type=Path, default=None, metavar="PNG", help="SoE and engine state: EMS vs DP vs PMP")
+    p.add_argument("--export", type=Path, default=None, metavar="DIR", help="trajectory CSVs: EMS and each method")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..check import check_bag
+    from .run import print_check
+
+    methods = parse_methods(args.method)
+    if "pmp" not in methods:
+        methods = ("pmp", *methods)  # s_ref comes from PMP; its row is cheap
+    data = check_bag(args.bag, methods=methods, plot=args.plot, export_dir=args.export)
+    if args.json:
+        print(json.dumps(data, indent=2, default=str))
+    else:
+        print_check(data)
+        if data.get("plot"):
+            print(f"wrote {data['plot']}")
+        for p in data.get("exported", []):
+            print(f"wrote {p}")
+    return 0
