@@ -18,10 +18,11 @@ $(PY):
 
 $(STAMP): pyproject.toml | $(PY)
 	$(PIP) install -q -e '.[dev]'
+	$(PY) tools/install_data_files.py
 	touch $@
 
 run: $(STAMP) $(ROS_STAMP)
-	$(VENV)/bin/hev-ems solve --cycle nedc --method all
+	$(VENV)/bin/hev-ems run
 
 test: $(STAMP) $(ROS_STAMP)
 	$(PY) -m pytest -q

@@ -168,7 +168,7 @@ def applied_controls(rec: Recording) -> Controls:
     """What the sim applied: the EMS reply, or (fallback steps) the torques the state shows."""
     c, s = rec.commands, rec.states
     use_state = (~c["has_reply"]) | ((s["flags"].astype(int) & FALLBACK) != 0)
-    pick = lambda a, b: np.where(use_state, s[b].astype(float), np.nan_to_num(c[a].astype(float)))  # noqa: E731
+    pick = lambda a, b: np.where(use_state, s[b].astype(float), np.nan_to_num(c[a].astype(float)))
     on = np.where(use_state, s["engine_on"].astype(bool), c["engine_on"])
     return Controls.from_arrays(on, pick("engine_torque_nm", "engine_torque_nm"),
                                 pick("motor_torque_nm", "motor_torque_nm"), pick("brake_torque_nm", "brake_torque_nm"))
@@ -219,15 +219,25 @@ def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "d
     controls = applied_controls(rec)
     resim = Plant(rec.vehicle).simulate(rec.demand, controls, rec.soe0)
     result = recorded_result(rec, resim)
-    offline = solve_offline(rec.vehicle, rec.demand, methods, engine_onoff=True, soe0=rec.soe0,
-                            dp_options=dp_options, progress=False)
-    score = score_result(rec.vehicle, rec.demand, result, rec.soe0, s_ref=offline.s_ref)
-    data = offline.to_dict()
+    offline_error = None
+    try:
+        offline = solve_offline(rec.vehicle, rec.demand, methods, engine_onoff=True, soe0=rec.soe0,
+                                dp_options=dp_options, progress=False)
+    except UserError as exc:  # e.g. a short (truncated) run whose final SoE target no strategy can reach
+        offline, offline_error = None, str(exc)
+    score = score_result(rec.vehicle, rec.demand, result, rec.soe0, s_ref=offline.s_ref if offline else None)
+    if offline is not None:
+        data = offline.to_dict()
+    else:
+        data = {"cycle": rec.cycle.name, "vehicle": rec.vehicle.name, "engine_onoff": True,
+                "distance_km": rec.demand.distance_m / 1000.0, "soe_initial": rec.soe0, "s_ref": None,
+                "charge_correction": "none: the offline reference failed", "results": {},
+                "offline_error": offline_error}
     data["cycle"] = rec.cycle.name
     data["vehicle_source"] = f"bag:{rec.path.name}"
     ems = _ems_summary(score, rec)
     gap = None
-    if "dp" in offline.runs:
+    if offline is not None and "dp" in offline.runs:
         dp = offline.runs["dp"].score.fuel_corrected_g
         gap = 100.0 * (score.fuel_corrected_g - dp) / dp
         ems["gap_to_dp_pct"] = gap
@@ -265,7 +275,7 @@ def check_bag(path: str | Path, *, methods: tuple[str, ...] = ("pmp", "cvx", "dp
     data, offline, result = check_recording(rec, methods, dp_options)
     if plot is not None:
         data["plot"] = str(plot_check(rec, offline, result, Path(plot)))
-    if export_dir is not None:
+    if export_dir is not None and offline is not None:
         data["exported"] = [str(p) for p in export_check(rec, offline, result, Path(export_dir))]
     return data
 
@@ -280,7 +290,7 @@ def plot_check(rec: Recording, offline, result: PlantResult, path: Path) -> Path
     t = np.concatenate([rec.demand.time_s, [rec.demand.time_s[-1] + rec.demand.dt_s[-1]]])
     runs = [("EMS (recorded)", result, "C0")]
     for name, colour in (("dp", "C2"), ("pmp", "C1")):
-        if name in offline.runs:
+        if offline is not None and name in offline.runs:
             runs.append((name.upper(), offline.runs[name].plant, colour))
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(10, 6), sharex=True, gridspec_kw={"height_ratios": [3, 2]})
     for i, (label, res, colour) in enumerate(runs):

@@ -22,6 +22,26 @@ under linear interpolation:
 
 Coefficients between nodes are interpolated linearly in ``w`` (``ConvexModel.coefficients``).
 
+Piecewise variants (``fuel_fit`` / ``electric_fit``, beyond the paper; the measurements behind them are
+in docs/CONVEX_MODEL_GAP.md). The strategies use the model's PIECES: at each speed the modelled power is
+the MAX of one or two convex quadratics (each with its own coefficients per node, interpolated in w), so
+it stays convex and the convex program stays a convex program (one cone per piece and step):
+
+- ``electric_fit="two_branch"`` (default): P_e >= max(q_gen(T_e), q_mot(T_e)), q_gen fitted on
+  [T_min, 0], q_mot on [0, T_max], each through the origin (c0 = 0: the plant's P_e(0) = 0) with
+  c2 >= 0. The machine's P_e has a kink at T_e = 0 (slope w / eta motoring, w eta generating); the
+  single quadratic runs through it with slope ~w and a spurious b0 > 0, so small motoring looks cheap
+  and small generating lucrative. ``"quadratic"``: the paper's single quadratic (Eq. 26).
+- ``fuel_fit="two_branch"`` (default): max of two quadratics with a split torque chosen per node
+  (least squares of the max over the whole range; the single quadratic when that is better). Maps
+  with a full-load enrichment knee (the Insight: linear to ~70 % load, then steep) are far from one
+  parabola. ``"quadratic"``: the paper's Eq. 25.
+
+``a0..b2`` are ALWAYS the paper's single quadratics (Eq. 25-26, what ``coefficients`` returns and
+``hev-ems fit`` prints); ``fuel_pieces`` / ``electric_pieces`` (shape (pieces, nodes, 3): c0, c1, c2)
+are what ``fuel_power_w`` / ``electric_power_w`` evaluate and the strategies use. With both fits
+"quadratic" the pieces are exactly a and b.
+
 Error report (the paper's Fig. 2 and 3), ``FitReport``: evaluated with the INTERPOLATED coefficients,
 at every node and at every midpoint between two nodes (where the interpolation error is largest), over
 the same torque range as the fit (``n_torques`` points). At one speed:
@@ -80,6 +100,30 @@ class ConvexModel:
     fuel_lhv_j_per_g: float
     accessory_power_w: float
     vehicle_name: str = ""
+    # the pieces the strategies use (module docstring); None: the single quadratics a / b
+    fuel_pieces: np.ndarray | None = None  # (pieces, nodes, 3)
+    electric_pieces: np.ndarray | None = None
+    fuel_fit: str = "quadratic"
+    electric_fit: str = "quadratic"
+
+    def __post_init__(self) -> None:
+        if self.fuel_pieces is None:
+            object.__setattr__(self, "fuel_pieces", np.stack([np.stack([self.a0, self.a1, self.a2], axis=1)]))
+        if self.electric_pieces is None:
+            object.__setattr__(self, "electric_pieces", np.stack([np.stack([self.b0, self.b1, self.b2], axis=1)]))
+
+    @property
+    def single_quadratic(self) -> bool:
+        """True when both models are one quadratic each (the paper's variant)."""
+        return self.fuel_pieces.shape[0] == 1 and self.electric_pieces.shape[0] == 1
+
+    def fuel_pieces_at(self, speed_radps) -> np.ndarray:
+        """Fuel pieces at shaft speed(s): array (pieces, 3, *shape) of (c0, c1, c2), linear in speed."""
+        return _pieces_at(self.speeds_radps, self.fuel_pieces, speed_radps)
+
+    def electric_pieces_at(self, speed_radps) -> np.ndarray:
+        """Electric pieces at shaft speed(s) (machine torque): array (pieces, 3, *shape)."""
+        return _pieces_at(self.speeds_radps, self.electric_pieces, speed_radps)
 
     def coefficients(self, speed_radps: np.ndarray | float) -> tuple[np.ndarray, ...]:
         """(a0, a1, a2, b0, b1, b2) at shaft speed(s), linear in speed between nodes, held at the ends."""
@@ -87,20 +131,16 @@ class ConvexModel:
         return tuple(np.interp(w, self.speeds_radps, getattr(self, n)) for n in COEFFICIENT_NAMES)
 
     def fuel_power_w(self, speed_radps: np.ndarray | float, engine_torque_nm: np.ndarray | float) -> np.ndarray:
-        """Fitted P_fuel(T_i, w) (engine on), W."""
-        a0, a1, a2, *_ = self.coefficients(speed_radps)
-        t = np.asarray(engine_torque_nm, dtype=float)
-        return a0 + t * (a1 + a2 * t)
+        """Modelled P_fuel(T_i, w) (engine on), W: the max of the fuel pieces."""
+        return max_of_pieces(self.fuel_pieces_at(speed_radps), np.asarray(engine_torque_nm, dtype=float))
 
     def fuel_rate_gps(self, speed_radps: np.ndarray | float, engine_torque_nm: np.ndarray | float) -> np.ndarray:
         """Fitted fuel mass rate, g/s (P_fuel / H_f)."""
         return self.fuel_power_w(speed_radps, engine_torque_nm) / self.fuel_lhv_j_per_g
 
     def electric_power_w(self, speed_radps: np.ndarray | float, machine_torque_nm: np.ndarray | float) -> np.ndarray:
-        """Fitted P_e(T_e, w) at SHAFT speed w, machine torque T_e, W."""
-        _, _, _, b0, b1, b2 = self.coefficients(speed_radps)
-        t = np.asarray(machine_torque_nm, dtype=float)
-        return b0 + t * (b1 + b2 * t)
+        """Modelled P_e(T_e, w) at SHAFT speed w, machine torque T_e, W: the max of the electric pieces."""
+        return max_of_pieces(self.electric_pieces_at(speed_radps), np.asarray(machine_torque_nm, dtype=float))
 
     def to_dict(self) -> dict:
         out = {k: _jsonable(getattr(self, k)) for k in self.__dataclass_fields__}
@@ -137,10 +177,30 @@ class FitReport:
         return {k: _jsonable(getattr(self, k)) for k in self.__dataclass_fields__}
 
 
+def _pieces_at(nodes: np.ndarray, pieces: np.ndarray, speed_radps) -> np.ndarray:
+    w = np.asarray(speed_radps, dtype=float)
+    out = np.empty((pieces.shape[0], 3) + w.shape)
+    for p in range(pieces.shape[0]):
+        for j in range(3):
+            out[p, j] = np.interp(w, nodes, pieces[p, :, j])
+    return out
+
+
+def max_of_pieces(coefs: np.ndarray, torque_nm: np.ndarray) -> np.ndarray:
+    """max_p (c0_p + c1_p T + c2_p T^2) for coefs (pieces, 3, ...) broadcast against T."""
+    c = coefs
+    out = c[0, 0] + torque_nm * (c[0, 1] + c[0, 2] * torque_nm)
+    for p in range(1, c.shape[0]):
+        out = np.maximum(out, c[p, 0] + torque_nm * (c[p, 1] + c[p, 2] * torque_nm))
+    return out
+
+
 def _jsonable(value):
     if isinstance(value, np.ndarray):
         if value.dtype == bool:
             return value.tolist()
+        if value.ndim > 1:
+            return [_jsonable(v) for v in value]
         return [None if not np.isfinite(x) else float(x) for x in value.tolist()]
     if isinstance(value, (float, np.floating)):
         return None if not np.isfinite(value) else float(value)
@@ -172,6 +232,60 @@ def fit_quadratic_nonneg(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         c[concave] = np.concatenate([c_lin, np.zeros((c_lin.shape[0], 1))], axis=1)
     s = scale[:, 0]
     return np.stack([c[:, 0], c[:, 1] / s, c[:, 2] / s**2], axis=1) + 0.0  # + 0.0: no -0.0
+
+
+def fit_quadratic_origin_nonneg(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Least-squares c1 x + c2 x^2 per row (c0 = 0) with c2 >= 0; (n, 3) with c0 = 0.
+
+    As ``fit_quadratic_nonneg`` (scaled basis, batched QR, the best line c2 = 0 where the unconstrained
+    c2 < 0). Rows whose samples are all x = 0 give zeros.
+    """
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    y = np.atleast_2d(np.asarray(y, dtype=float))
+    scale = np.max(np.abs(x), axis=1, keepdims=True)
+    ok = scale[:, 0] > 0.0
+    c = np.zeros((x.shape[0], 2))
+    if np.any(ok):
+        u = x[ok] / scale[ok]
+        basis = np.stack([u, u * u], axis=-1)
+        c_ok = _lstsq_batched(basis, y[ok])
+        concave = c_ok[:, 1] < 0.0
+        if np.any(concave):
+            uc, yc = u[concave], y[ok][concave]
+            c_ok[concave, 0] = np.sum(uc * yc, axis=1) / np.sum(uc * uc, axis=1)
+            c_ok[concave, 1] = 0.0
+        c[ok] = c_ok
+    s = np.where(ok, scale[:, 0], 1.0)
+    return np.stack([np.zeros(x.shape[0]), c[:, 0] / s, c[:, 1] / s**2], axis=1) + 0.0
+
+
+def fit_max_of_two_quadratics(x: np.ndarray, y: np.ndarray, min_samples: int = 4) -> np.ndarray:
+    """Per row, two convex quadratics whose MAX fits y in least squares; (2, n, 3).
+
+    The split sample j is searched over the row: piece 1 is the constrained fit of samples [0, j],
+    piece 2 of samples [j, m-1]; the candidate whose max has the smallest squared error over the whole
+    row wins, the single quadratic (both pieces equal) included, so the result is never worse than
+    ``fit_quadratic_nonneg`` in least squares. ``x`` rows ascending.
+    """
+    x = np.atleast_2d(np.asarray(x, dtype=float))
+    y = np.atleast_2d(np.asarray(y, dtype=float))
+    n, m = x.shape
+    single = fit_quadratic_nonneg(x, y)
+    best = np.stack([single, single])
+    err = np.sum((_quad(single, x) - y) ** 2, axis=1)
+    for j in range(min_samples - 1, m - min_samples + 1):
+        c1 = fit_quadratic_nonneg(x[:, : j + 1], y[:, : j + 1])
+        c2 = fit_quadratic_nonneg(x[:, j:], y[:, j:])
+        e = np.sum((np.maximum(_quad(c1, x), _quad(c2, x)) - y) ** 2, axis=1)
+        better = e < err * (1.0 - 1e-12)
+        if np.any(better):
+            err = np.where(better, e, err)
+            best[0, better], best[1, better] = c1[better], c2[better]
+    return best
+
+
+def _quad(c: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return c[:, 0:1] + x * (c[:, 1:2] + c[:, 2:3] * x)
 
 
 def _lstsq_batched(basis: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -219,17 +333,48 @@ def _machine_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[n
     return torques, power
 
 
-def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100, n_torques: int = 50) -> ConvexModel:
-    """Fit Eq. 25-26 on the vehicle's maps and freeze the battery at ``soe_ref`` (Eq. 22-23)."""
+FITS = ("quadratic", "two_branch")
+DEFAULT_FUEL_FIT = "two_branch"
+DEFAULT_ELECTRIC_FIT = "two_branch"
+
+
+def _branch_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[np.ndarray, ...]:
+    """Generating [T_min, 0] and motoring [0, T_max] samples (ascending), their true P_e."""
+    mach = vehicle.machine
+    w_m = np.minimum(mach.speed_ratio_to_engine * w, mach.max_speed_radps)
+    t_lo = np.minimum(mach.min_torque_nm(w_m), 0.0)
+    t_hi = np.maximum(mach.max_torque_nm(w_m), 0.0)
+    zero = np.zeros_like(t_lo)
+    t_gen, t_mot = _torque_samples(t_lo, zero, n_torques), _torque_samples(zero, t_hi, n_torques)
+    ww = np.broadcast_to(w_m[:, None], t_gen.shape)
+    return t_gen, mach.electric_power_w(ww, t_gen), t_mot, mach.electric_power_w(ww, t_mot)
+
+
+def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100, n_torques: int = 50,
+                     fuel_fit: str = DEFAULT_FUEL_FIT, electric_fit: str = DEFAULT_ELECTRIC_FIT) -> ConvexModel:
+    """Fit Eq. 25-26 on the vehicle's maps and freeze the battery at ``soe_ref`` (Eq. 22-23).
+
+    ``fuel_fit`` / ``electric_fit``: "two_branch" (default) or "quadratic" (the paper's); see the
+    module docstring. ``a0..b2`` are the paper's single quadratics whatever the choice.
+    """
     if not (isinstance(soe_ref, (int, float)) and 0.0 <= soe_ref <= 1.0):
         raise UserError(f"soe_ref must be a number in [0, 1], got {soe_ref!r}")
     if int(n_speeds) < 2 or int(n_torques) < 3:
         raise UserError(f"need n_speeds >= 2 and n_torques >= 3, got {n_speeds} and {n_torques}")
+    for name, value in (("fuel_fit", fuel_fit), ("electric_fit", electric_fit)):
+        if value not in FITS:
+            raise UserError(f"{name} must be one of {', '.join(FITS)}, got {value!r}")
     w = speed_grid(vehicle, int(n_speeds))
     _, t_eng, p_fuel = _engine_samples(vehicle, w, int(n_torques))
     t_mach, p_elec = _machine_samples(vehicle, w, int(n_torques))
     a = fit_quadratic_nonneg(t_eng, p_fuel)
     b = fit_quadratic_nonneg(t_mach, p_elec)
+    fuel_pieces = fit_max_of_two_quadratics(t_eng, p_fuel) if fuel_fit == "two_branch" else a[None]
+    if electric_fit == "two_branch":
+        t_gen, p_gen, t_mot, p_mot = _branch_samples(vehicle, w, int(n_torques))
+        electric_pieces = np.stack([fit_quadratic_origin_nonneg(t_gen, p_gen), fit_quadratic_origin_nonneg(t_mot, p_mot)])
+    else:
+        electric_pieces = b[None]
     bat = vehicle.battery
     i_min, i_max = bat.current_limits_a(soe_ref)
     return ConvexModel(
@@ -244,7 +389,8 @@ def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100
         engine_max_speed_radps=float(vehicle.engine.max_speed_radps),
         machine_max_speed_radps=float(vehicle.machine.max_speed_radps),
         fuel_lhv_j_per_g=float(vehicle.engine.fuel_lhv_j_per_g), accessory_power_w=float(vehicle.accessory_power_w),
-        vehicle_name=vehicle.name,
+        vehicle_name=vehicle.name, fuel_pieces=np.ascontiguousarray(fuel_pieces),
+        electric_pieces=np.ascontiguousarray(electric_pieces), fuel_fit=fuel_fit, electric_fit=electric_fit,
     )
 
 
@@ -295,5 +441,6 @@ def fit_report(model: ConvexModel, vehicle: Vehicle, n_torques: int = 50) -> Fit
     )
 
 
-__all__ = ["COEFFICIENT_NAMES", "ConvexModel", "FitReport", "fit_convex_model", "fit_quadratic_nonneg", "fit_report",
-           "speed_grid", "RPM"]
+__all__ = ["COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "FITS", "ConvexModel", "FitReport",
+           "fit_convex_model", "fit_max_of_two_quadratics", "fit_quadratic_nonneg", "fit_quadratic_origin_nonneg",
+           "fit_report", "max_of_pieces", "speed_grid", "RPM"]

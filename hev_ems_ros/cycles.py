@@ -36,6 +36,10 @@ REQUIRED_COLUMNS = ("time_s", "speed_kmh")
 GEAR_COLUMN = "gear"
 MIN_SAMPLES = 2  # one step
 TIME_STEP_TOLERANCE_S = 1e-6
+# Plausibility bounds: outside them a demand overflows to inf/NaN (v^2, dv/dt) or is meaningless.
+MAX_SPEED_KMH = 500.0
+TIME_STEP_RANGE_S = (1e-3, 3600.0)
+MAX_GEAR = 255  # PowertrainDemand.gear is uint8; a gear above the vehicle's count is capped (PLANT.md)
 SHIFT_IDLE_MARGIN = 1.1  # default shift rule: candidate gears keep w_dem >= 1.1 w_idle
 
 
@@ -153,6 +157,11 @@ def read_cycle_csv(path: Path, name: str | None = None) -> Cycle:
     if neg.size:
         k = int(neg[0])
         raise InputFileError(path, f"negative speed {speed_kmh[k]:g} km/h", f"line {lines[k]}, speed_kmh")
+    fast = np.flatnonzero(speed_kmh > MAX_SPEED_KMH)
+    if fast.size:
+        k = int(fast[0])
+        raise InputFileError(path, f"implausible speed {speed_kmh[k]:g} km/h (above {MAX_SPEED_KMH:g} km/h)",
+                             f"line {lines[k]}, speed_kmh")
     dt = np.diff(time_s)
     bad = np.flatnonzero(dt <= 0.0)
     if bad.size:
@@ -164,13 +173,16 @@ def read_cycle_csv(path: Path, name: str | None = None) -> Cycle:
         k = int(bad[0]) + 1
         raise InputFileError(path, f"non-uniform time step: {dt[k - 1]:g} s here, {dt[0]:g} s at the start",
                              f"line {lines[k]}, time_s")
+    if not TIME_STEP_RANGE_S[0] <= dt[0] <= TIME_STEP_RANGE_S[1]:
+        raise InputFileError(path, f"time step {dt[0]:g} s outside [{TIME_STEP_RANGE_S[0]:g}, "
+                             f"{TIME_STEP_RANGE_S[1]:g}] s", f"line {lines[1]}, time_s")
     gear = None
     if GEAR_COLUMN in values:
         g = values[GEAR_COLUMN]
-        bad = np.flatnonzero((g < 0.0) | (g != np.round(g)))
+        bad = np.flatnonzero((g < 0.0) | (g > MAX_GEAR) | (g != np.round(g)))
         if bad.size:
             k = int(bad[0])
-            raise InputFileError(path, f"gear must be a non-negative integer, got {g[k]:g}",
+            raise InputFileError(path, f"gear must be a non-negative integer (at most {MAX_GEAR}), got {g[k]:g}",
                                  f"line {lines[k]}, gear")
         gear = g.astype(np.int64)
     return Cycle(name=name or path.stem, time_s=time_s, speed_mps=speed_kmh * KMH, gear=gear, source=str(path))

@@ -123,7 +123,7 @@ def run_closed_loop(cycle="nedc", vehicle=None, bag_path: str | os.PathLike | No
 def validate_ems_params(strategy: str, ems_params: dict[str, Any], core_factory=None) -> None:
     """UserError naming unknown EMS parameters, bad values or an unknown strategy (before any
     node starts: rclpy would silently ignore an override of an undeclared name)."""
-    from .node import STRATEGIES, default_core_factory
+    from .core import STRATEGIES, default_core_factory
 
     if strategy not in STRATEGIES:
         raise UserError(f"strategy {strategy!r} unknown (choose from {', '.join(STRATEGIES)})")
@@ -192,7 +192,7 @@ def _run_in_process(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_
         if bag is not None:
             extra = _extra(sim, strategy, mode, False, executor)
             if core_factory is not None:
-                from .node import core_path
+                from .core import core_path
 
                 extra["core_class"] = core_path(core_factory)
             _run_info(bag, cyc, veh, ems.params, extra)
@@ -280,7 +280,7 @@ def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_t
 
     from hev_sim_node.recorder import Recorder
 
-    from .node import core_path
+    from .core import core_path
     from .ros_util import make_executor
 
     core_class = core_path(core_factory) if core_factory is not None else ""
@@ -389,7 +389,7 @@ def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_t
 
 def _core_defaults(core_factory=None) -> dict[str, Any]:
     try:
-        from .node import default_core_factory
+        from .core import default_core_factory
 
         factory = core_factory or default_core_factory()
     except ImportError:

@@ -9,7 +9,8 @@ WARN); ``equivalence_factor`` is NaN only when the split has none (the message's
 Parameters (declared with descriptors; ``config/ems.yaml``): ``vehicle`` (read-only: built-in name
 or YAML path), ``strategy`` (adaptive | fixed | plan), ``diagnostics_period_steps`` and every entry
 of ``OnlineEms.PARAMETERS``. A change at run time is validated (ranges, ``validate_params``) and
-rejected with the reason, else the core is rebuilt and continues from the last SoE seen.
+rejected with the reason, else applied with the core's ``set_params`` (a new strategy: a new
+core, continuing from the last SoE seen).
 
 Run alone: ``hev-ems-node --ros-args --params-file config/ems.yaml`` or ``ros2 run hev_ems_ros
 ems_node``.
@@ -26,46 +27,26 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from . import ros_env
-from .ros_util import declare_all, descriptor, diagnostic_array, percentiles_us, result, stamp
+from .core import STRATEGIES, core_path, default_core_factory, import_core  # noqa: F401 (re-exported)
+from .ros_util import (
+    declare_all,
+    descriptor,
+    diagnostic_array,
+    percentiles_us,
+    result,
+    stamp,
+)
 
 NODE_NAME = "hev_ems"
-STRATEGIES = ("adaptive", "fixed", "plan")
 STATUS_CODES = {"OK": 0, "SATURATED": 1, "FALLBACK": 2}
 
 # Parameters of the node itself (the core's come from OnlineEms.PARAMETERS).
 NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
-    "strategy": ("adaptive", "online strategy: adaptive (s adapted to the SoE), fixed (constant s) "
-                             "or plan (follows an offline plan)", None),
-    "diagnostics_period_steps": (100, "publish /diagnostics every this many demands (and on a "
-                                      "status change)", (1, 1_000_000)),
+    "strategy": ("adaptive", ("online strategy: adaptive (s adapted to the SoE), fixed (constant s) "
+                              "or plan (follows an offline plan)"), None),
+    "diagnostics_period_steps": (100, "publish /diagnostics every this many demands (and on a status change)",
+                                 (1, 1_000_000)),
 }
-
-
-def default_core_factory():
-    """The OnlineEms class (imported on first use)."""
-    from .strategies.adaptive import OnlineEms
-
-    return OnlineEms
-
-
-def import_core(path: str):
-    """``module:Class`` -> the class ("" -> OnlineEms). A strategy with OnlineEms's interface."""
-    if not path:
-        return default_core_factory()
-    import importlib
-
-    module, _, name = path.partition(":")
-    if not module or not name:
-        raise ValueError(f"core_class {path!r}: expected module:Class")
-    obj = importlib.import_module(module)
-    for part in name.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
-def core_path(factory) -> str:
-    """The ``module:Class`` of a class (for a node in another process)."""
-    return f"{factory.__module__}:{factory.__qualname__}"
 
 
 class EmsNode(Node):
@@ -151,13 +132,17 @@ class EmsNode(Node):
         problems = self._problems(node_values, core_values)
         if problems:
             return result(False, "; ".join(problems))
-        if any(p.name in self._core_names or p.name == "strategy" for p in params):
+        strategy_changed = node_values["strategy"] != self._node_values["strategy"]
+        if strategy_changed or any(p.name in self._core_names for p in params):
             try:
-                core = self._build(node_values["strategy"], core_values)
-                core.reset(self._last_soe)
+                if not strategy_changed and hasattr(self.core, "set_params"):
+                    self.core.set_params({p.name: p.value for p in params if p.name in self._core_names})
+                else:  # a new strategy: a new core, continuing from the last SoE seen
+                    core = self._build(node_values["strategy"], core_values)
+                    core.reset(self._last_soe)
+                    self.core = core
             except Exception as exc:  # noqa: BLE001 (a core that rejects the values)
                 return result(False, f"the strategy rejected the parameters: {exc}")
-            self.core = core
         self._node_values, self._core_values = node_values, core_values
         self.get_logger().info("parameters changed: " + ", ".join(f"{p.name}={p.value}" for p in params))
         return result(True)
@@ -264,8 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if node is not None:
             stats = node.decision_stats()
-            node.get_logger().info(f"EMS done: {node.counts}, decision p50 {stats['p50_us']} us, "
-                                   f"p99 {stats['p99_us']} us")
+            p50, p99 = (f"{v:.1f}" if v is not None else "-" for v in (stats["p50_us"], stats["p99_us"]))
+            print(f"hev-ems-node: done: {node.counts}, decision p50 {p50} us, p99 {p99} us", file=sys.stderr)
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()

@@ -96,7 +96,7 @@ def simulate_online(vehicle: Vehicle, demand, ems: OnlineEms, soe0: float = 0.5,
 
 
 def _dp_key(vehicle: Vehicle, cycle: str) -> str:
-    return f"{vehicle.name}|{vehicle.source}|{cycle}"
+    return f"{vehicle.name}|{cycle}"
 
 
 def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5, dp_cache: Path | None = None,

@@ -9,13 +9,19 @@ here only use ``spin_once`` and ``spin_until_future_complete``.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                ParameterType, SetParametersResult)
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    ParameterType,
+    SetParametersResult,
+)
 
 EXECUTORS = ("auto", "events", "single")
 
@@ -34,7 +40,17 @@ def make_executor(context, kind: str = "auto"):
             if kind == "events":
                 raise
         else:
-            return EventsExecutor(context=context)
+            # EventsExecutor() calls faulthandler.enable(), which needs a real stderr file (not
+            # pytest's capture or an IDE console): lend it the process's own for that moment.
+            saved = sys.stderr
+            try:
+                sys.stderr.fileno()
+            except (AttributeError, OSError, ValueError):
+                sys.stderr = sys.__stderr__
+            try:
+                return EventsExecutor(context=context)
+            finally:
+                sys.stderr = saved
     from rclpy.executors import SingleThreadedExecutor
 
     return SingleThreadedExecutor(context=context)
@@ -47,7 +63,7 @@ def executor_name(executor) -> str:
 
 def stamp(time_s: float) -> Time:
     """builtin_interfaces/Time of a simulation time in seconds (>= 0)."""
-    ns = int(round(float(time_s) * 1e9))
+    ns = round(float(time_s) * 1e9)
     return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
 
 

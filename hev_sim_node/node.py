@@ -49,11 +49,11 @@ SIM_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
     "rate_hz": (10.0, "realtime mode: steps per second of wall time", (0.01, 100000.0)),
     "reply_timeout_s": (1.0, "lockstep: wait this long for the reply to a demand, then fall back",
                         (1e-4, 3600.0)),
-    "fallback_policy": ("rule", "no reply in time: rule (apply the charge-sustaining fallback split, "
-                                "counted, FLAG_FALLBACK) or abort (end the run)", None),
+    "fallback_policy": ("rule", ("no reply in time: rule (apply the charge-sustaining fallback split, "
+                                 "counted, FLAG_FALLBACK) or abort (end the run)"), None),
     "max_steps": (0, "stop after this many steps (0: the whole cycle)", (0, 1_000_000_000)),
-    "wait_for_subscribers": (1, "before the first demand, wait until this many subscribers match "
-                                "/hev/demand (and an EMS publishes /hev/torque_split); 0: do not wait",
+    "wait_for_subscribers": (1, ("before the first demand, wait until this many subscribers match "
+                                 "/hev/demand (and an EMS publishes /hev/torque_split); 0: do not wait"),
                              (0, 1000)),
     "start_timeout_s": (30.0, "give up when the subscribers do not appear within this time", (0.0, 3600.0)),
     "diagnostics_period_steps": (100, "publish /diagnostics every this many steps (and on fallbacks)",
@@ -106,7 +106,7 @@ class SimSummary:
 
 def _default_fallback(vehicle, core_class: str = "") -> Callable:
     """``fallback_split`` of the EMS core (``core_class`` module:Class, '' = OnlineEms)."""
-    from hev_ems_ros.node import import_core
+    from hev_ems_ros.core import import_core
 
     return import_core(core_class)(vehicle).fallback_split
 
@@ -286,9 +286,12 @@ class SimNode(Node):
         need = self.p["wait_for_subscribers"]
         if need <= 0:
             return
+        recorders = need - 1  # subscribers of /hev/demand beyond the EMS also record /hev/state and the replies
         deadline = time.monotonic() + self.p["start_timeout_s"]
         while (self._pub_demand.get_subscription_count() < need
-               or self.count_publishers(ros_env.TOPIC_TORQUE_SPLIT) < 1):
+               or self.count_publishers(ros_env.TOPIC_TORQUE_SPLIT) < 1
+               or self._pub_state.get_subscription_count() < recorders
+               or self.count_subscribers(ros_env.TOPIC_TORQUE_SPLIT) < 1 + recorders):
             if time.monotonic() > deadline:
                 raise UserError(f"no EMS found: {self._pub_demand.get_subscription_count()} of {need} subscriber(s) "
                                 f"on {ros_env.TOPIC_DEMAND} after {self.p['start_timeout_s']} s (is hev-ems-node "
@@ -312,10 +315,8 @@ class SimNode(Node):
             self._wall1 = time.perf_counter()
             self.done = True
         summary = self.summary()
-        try:
+        if self.context.ok():  # not after Ctrl-C shut the context down
             self.publish_diagnostics()
-        except Exception:  # noqa: BLE001 (context already shut down by Ctrl-C)
-            pass
         self.get_logger().info("run finished: " + summary.describe())
         if self.p["summary_path"]:
             Path(self.p["summary_path"]).write_text(json.dumps(summary.to_dict(), indent=2))
@@ -385,10 +386,8 @@ class SimNode(Node):
         from rclpy.duration import Duration
 
         for pub in (self._pub_demand, self._pub_state, self._pub_diag):
-            try:
+            if self.context.ok():
                 pub.wait_for_all_acked(Duration(seconds=timeout_s))
-            except Exception:  # noqa: BLE001 (best effort)
-                pass
 
 
 def _domain() -> str:

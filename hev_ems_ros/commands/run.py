@@ -76,8 +76,12 @@ def _us(v) -> str:
 
 
 def print_check(data: dict, out=sys.stdout) -> None:
-    print(f"check: {data['cycle']}, {data['distance_km']:.3f} km, s_ref {data['s_ref']:.4f} "
-          f"(charge-corrected to SoE {data['soe_initial']:.3f})", file=out)
+    if data.get("offline_error"):
+        print(f"check: {data['cycle']}: no offline reference ({data['offline_error']}); EMS fuel not corrected",
+              file=out)
+    else:
+        print(f"check: {data['cycle']}, {data['distance_km']:.3f} km, s_ref {data['s_ref']:.4f} "
+              f"(charge-corrected to SoE {data['soe_initial']:.3f})", file=out)
     print(f"  {'':14s} {'L/100km':>8s} {'corr.':>8s} {'gap DP %':>8s} {'SoE end':>8s} {'on %':>6s} {'feasible':>8s}",
           file=out)
     rows = [("EMS (online)", data["ems"])] + [(
@@ -86,7 +90,7 @@ def print_check(data: dict, out=sys.stdout) -> None:
         gap = r.get("gap_to_dp_pct")
         gap_s = f"{gap:8.2f}" if gap is not None else f"{'-':>8s}"
         print(f"  {label:14s} {r['fuel_l_per_100km']:8.3f} {r['fuel_corrected_l_per_100km']:8.3f} {gap_s} "
-              f"{r['soe_final']:8.4f} {100 * r['engine_on_fraction']:6.1f} {str(r['feasible']):>8s}", file=out)
+              f"{r['soe_final']:8.4f} {100 * r['engine_on_fraction']:6.1f} {r['feasible']!s:>8s}", file=out)
     t = data["truncation"]
     if not t["complete"]:
         print(f"  note: the recording holds {t['steps_recorded']} of {t['steps_planned']} steps "

@@ -27,6 +27,7 @@ or demand beyond all of them); ``FALLBACK`` when the inputs were invalid (NaN, i
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,15 +37,19 @@ from ..convex_model import ConvexModel, fit_convex_model
 from ..cycles import _shaft_torque, default_shift_rule
 from ..errors import SolverError, UserError
 from ..plant import Controls, _ScalarPack
+from ..vehicle.maps import interp_scalar
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
-from .pmp import ScalarPmpRule, decide_steps, prepare_steps, solve_equivalence_factor, _SoeModel
+from .pmp import ScalarPmpRule, _SoeModel, decide_steps, prepare_steps, solve_equivalence_factor
 
 MODES = ("adaptive", "fixed", "plan")
 OK, SATURATED, FALLBACK = "OK", "SATURATED", "FALLBACK"
 KMH = 1.0 / 3.6
 SWEEP_SPEEDS_KMH = tuple(range(10, 131, 5))  # synthetic steady-speed sweep for s0 and G
 SENSITIVITY_STEP = 0.10  # relative half-width of the secant for G
+REGEN_SPEEDS_KMH = tuple(range(0, 161, 10))  # synthetic stops for the speed-dependent SoE target
+REGEN_DECEL_MPS2 = 1.0
+NEAR_LIMIT = 0.8  # the true machine map is checked when the fitted battery power is beyond this share of a limit
 S_ABS_MAX = 100.0  # no s beyond this, whatever the guard asks
 
 
@@ -70,26 +75,30 @@ class Tuning:
     energy_j: float
     sweep_steps: int
     source: str  # "sweep" or "marginal" (when the sweep has no charge-sustaining s)
+    regen_speeds_mps: tuple[float, ...] = (0.0,)  # recoverable braking energy vs vehicle speed (synthetic stops)
+    regen_soe: tuple[float, ...] = (0.0,)  # SoE that a stop from that speed gives back (lossless battery)
 
 
 # name -> (default, description, (min, max)); defaults justified in docs/ONLINE_EMS.md
 PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
     "soe_target": (0.0, "SoE the adaptation holds; 0: the SoE at reset (the run's start)", (0.0, 1.0)),
-    "s0": (0.0, "nominal equivalence factor; 0: derived from the vehicle (charge-sustaining s of a "
-                "synthetic steady-speed sweep)", (0.0, S_ABS_MAX)),
+    "s0": (0.0, ("nominal equivalence factor; 0: derived from the vehicle (charge-sustaining s of a "
+                 "synthetic steady-speed sweep)"), (0.0, S_ABS_MAX)),
     "s_fixed": (0.0, "equivalence factor of strategy fixed; 0: s0", (0.0, S_ABS_MAX)),
-    "time_constant_s": (600.0, "closed-loop time constant of the proportional SoE feedback, s "
-                               "(Kp = E_max / (G tau), G = -dP_batt/ds of the sweep)", (1.0, 1e6)),
-    "integral_time_s": (3000.0, "integral time T_i of the SoE feedback, s (Ki = Kp / T_i); 0: no integral",
+    "time_constant_s": (60.0, ("closed-loop time constant of the proportional SoE feedback, s "
+                               "(Kp = E_max / (G tau), G = -dP_batt/ds of the sweep)"), (1.0, 1e6)),
+    "integral_time_s": (10000.0, "integral time T_i of the SoE feedback, s (Ki = Kp / T_i); 0: no integral",
                         (0.0, 1e7)),
     "s_min_rel": (0.7, "lower bound of the adapted s, relative to s0", (0.0, 1.0)),
     "s_max_rel": (1.5, "upper bound of the adapted s, relative to s0", (1.0, 10.0)),
     "guard_band_soe": (0.05, "width of the SoE guard band inside each SoE limit", (0.0, 0.5)),
-    "guard_gain": (1.0, "s is multiplied by (1 + gain x^2) at depth x in [0, 1] of the lower band "
-                        "(divided near the upper limit)", (0.0, 100.0)),
+    "guard_gain": (1.0, ("s is multiplied by (1 + gain x^2) at depth x in [0, 1] of the lower band "
+                         "(divided near the upper limit)"), (0.0, 100.0)),
+    "regen_anticipation": (0.65, ("lower the SoE target by this times the SoE a stop from the current "
+                                  "vehicle speed would regain (0: constant target)"), (0.0, 3.0)),
     "battery_margin": (0.03, "fraction of the plant's battery power limits kept free", (0.0, 0.5)),
-    "fallback_charge_rel": (0.1, "fallback: charging power at a full-band SoE deficit, as a fraction of "
-                                 "the battery's charge power limit", (0.0, 1.0)),
+    "fallback_charge_rel": (0.1, ("fallback: charging power at a full-band SoE deficit, as a fraction of "
+                                  "the battery's charge power limit"), (0.0, 1.0)),
     "engine_onoff": (True, "allow the engine to stop (false: always on, the paper's case 1)", None),
 }
 
@@ -158,7 +167,7 @@ def derive_tuning(vehicle: Vehicle, model: ConvexModel | None = None) -> Tuning:
     st = prepare_steps(model, w, t, gear, vehicle)
     n = int(w.size)
     # cross-check (and fallback): marginal fuel power per marginal electric power at the engine-only point
-    a0, a1, a2, b0, b1, b2 = model.coefficients(w)
+    _, a1, a2, _, b1, _ = model.coefficients(w)
     k = model.speed_ratio_to_engine
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = k * (a1 + 2.0 * a2 * t) / b1
@@ -181,8 +190,34 @@ def derive_tuning(vehicle: Vehicle, model: ConvexModel | None = None) -> Tuning:
     h = SENSITIVITY_STEP
     g = (mean_p(s0 * (1.0 - h)) - mean_p(s0 * (1.0 + h))) / (2.0 * h * s0)
     p_floor = 0.01 * abs(model.ocv_v * model.i_min_a)  # 1 % of the charge power per unit s
+    speeds, regen = regen_table(vehicle, model)
     return Tuning(s0=s0, s0_marginal=s_marg, sensitivity_w=max(g, p_floor, 1.0), energy_j=float(model.energy_j),
-                  sweep_steps=n, source=source)
+                  sweep_steps=n, source=source, regen_speeds_mps=speeds, regen_soe=regen)
+
+
+def regen_table(vehicle: Vehicle, model: ConvexModel, speeds_kmh=REGEN_SPEEDS_KMH,
+                decel_mps2: float = REGEN_DECEL_MPS2) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """SoE regained by a synthetic stop at ``decel_mps2`` from each speed (the PMP rule's braking branch:
+    regeneration within the machine and battery limits, the vehicle's own body and gears; no drive cycle)."""
+    b = vehicle.body
+    out = [0.0]
+    v_list = [float(v) * KMH for v in speeds_kmh if v > 0]
+    for v_start in v_list:
+        n = max(math.ceil(v_start / decel_mps2), 1)
+        v_k = np.maximum(v_start - decel_mps2 * np.arange(n + 1), 0.0)
+        vbar = 0.5 * (v_k[:-1] + v_k[1:])
+        acc = np.diff(v_k)
+        force = b.mass_kg * acc + np.where(vbar > 0.0, b.mass_kg * b.gravity_mps2 * b.rolling_resistance_coeff, 0.0) \
+            + 0.5 * b.air_density_kg_m3 * b.frontal_area_m2 * b.drag_coefficient * vbar**2
+        w0, t0 = vbar / b.wheel_radius_m, force * b.wheel_radius_m
+        gear = default_shift_rule(vehicle, w0, t0)
+        tr = vehicle.transmission
+        ratio = tr.ratio(gear).astype(float)
+        eta = np.asarray(tr.efficiency(gear, w0, t0), dtype=float)
+        st = prepare_steps(model, w0 * ratio, _shaft_torque(t0, eta, ratio), gear, vehicle)
+        p = np.where(st.braking, st.p_brake - st.p_aux_w, 0.0)  # the accessories are not the stop's doing
+        out.append(max(-float(np.sum(p)) / model.energy_j, 0.0))
+    return (0.0, *v_list), tuple(out)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -221,6 +256,8 @@ class OnlineEms:
         self._w_max = float(vehicle.engine.max_speed_radps)
         self._wm_max = float(vehicle.machine.max_speed_radps)
         self._soe_lo, self._soe_hi = (float(v) for v in vehicle.battery.soe_limits)
+        self._regen_v = [float(v) for v in self.tuning.regen_speeds_mps]
+        self._regen_soe = [float(v) for v in self.tuning.regen_soe]
         self._plan = None
         self._plan_s = float("nan")
         if mode == "plan":
@@ -264,6 +301,7 @@ class OnlineEms:
         self.margin = float(p["battery_margin"])
         self.onoff = bool(p["engine_onoff"])
         self.fallback_rel = float(p["fallback_charge_rel"])
+        self.regen_gain = float(p["regen_anticipation"])
         if hasattr(self, "integral"):  # keep the integral inside the (possibly new) bounds
             span = self.s_max - self.s_min
             self.integral = min(max(self.integral, -span), span)
@@ -299,9 +337,15 @@ class OnlineEms:
             return s / (1.0 + self.guard_gain * min(x, 1.0) ** 2)
         return s
 
-    def update_factor(self, soe: float, dt_s: float) -> float:
+    def target_at(self, vehicle_speed_mps: float) -> float:
+        """The SoE target at this speed: lowered by the SoE that braking to a stop would give back."""
+        if self.regen_gain <= 0.0 or not vehicle_speed_mps > 0.0:
+            return self.soe_target
+        return self.soe_target - self.regen_gain * interp_scalar(self._regen_v, self._regen_soe, vehicle_speed_mps)
+
+    def update_factor(self, soe: float, dt_s: float, vehicle_speed_mps: float = 0.0) -> float:
         """s of this step from the measured SoE (mode adaptive), then the integral for the next step."""
-        e = self.soe_target - soe
+        e = self.target_at(vehicle_speed_mps) - soe
         s_raw = self.s0 + self.kp * e + self.integral
         s = min(max(s_raw, self.s_min), self.s_max)
         # conditional integration: not while clamped and the error pushes further out
@@ -330,20 +374,22 @@ class OnlineEms:
         self.steps += 1
         if self.mode == "plan":
             return self._plan_decision(int(step), w, t, gear, soe_f)
-        s = self.update_factor(soe_f, dt_s) if self.mode == "adaptive" else self.s_fixed
+        v = float(vehicle_speed_mps) if _finite(vehicle_speed_mps) else 0.0
+        s = self.update_factor(soe_f, dt_s, v) if self.mode == "adaptive" else self.s_fixed
         self.s = s
-        p_lo, p_hi = self._window(soe_f, dt_s)
-        on, ti, te, tb = self.rule.decide(w, t, gear, s, self.onoff, (p_lo, p_hi))
-        # the rule's b-fit may underestimate P_e: check the true machine map, tighten once if needed
-        p_true = self.vehicle.machine.electric_power_w_scalar(self._k * w, te) + self.rule.p_aux
-        p_fit = self._p_fit(w, te)
         pl, ph, _, _ = self._pack.power_bounds(soe_f, dt_s)
-        if p_true > ph or p_true < pl:
-            err = p_true - p_fit
-            on, ti, te, tb = self.rule.decide(w, t, gear, s, self.onoff,
-                                              (min(p_lo - min(err, 0.0), 0.0), max(p_hi - max(err, 0.0), 0.0)))
-            p_fit = self._p_fit(w, te)
-            p_lo, p_hi = min(p_lo - min(err, 0.0), 0.0), max(p_hi - max(err, 0.0), 0.0)
+        m = 1.0 - self.margin
+        p_lo, p_hi = pl * m, ph * m
+        on, ti, te, tb = self.rule.decide(w, t, gear, s, self.onoff, (p_lo, p_hi))
+        # the rule's b-fit may underestimate P_e: near a limit check the true machine map, tighten once if needed
+        p_fit = self._p_fit(w, te)
+        if p_fit > NEAR_LIMIT * ph or p_fit < NEAR_LIMIT * pl:
+            p_true = self.vehicle.machine.electric_power_w_scalar(self._k * w, te) + self.rule.p_aux
+            if not pl <= p_true <= ph:
+                err = p_true - p_fit
+                p_lo, p_hi = min(p_lo - min(err, 0.0), 0.0), max(p_hi - max(err, 0.0), 0.0)
+                on, ti, te, tb = self.rule.decide(w, t, gear, s, self.onoff, (p_lo, p_hi))
+                p_fit = self._p_fit(w, te)
         status = self._status(w, t, gear, on, ti, te, tb, p_fit, p_lo, p_hi)
         return Decision(bool(on), float(ti), float(te), float(tb), float(s), status)
 
@@ -354,8 +400,20 @@ class OnlineEms:
         return p_lo * m, p_hi * m
 
     def _p_fit(self, w: float, te: float) -> float:
-        c, it = self.rule.coef, self.rule._interp
-        return it(c[3], w) + te * (it(c[4], w) + it(c[5], w) * te) + self.rule.p_aux
+        """Fitted P_batt = b0 + b1 T_e + b2 T_e^2 + P_aux at shaft speed w (one bisection for the three)."""
+        xs = self.rule.sp
+        _, _, _, b0, b1, b2 = self.rule.coef
+        if w <= xs[0]:
+            i, f = 0, 0.0
+        elif w >= xs[-1]:
+            i, f = len(xs) - 2, 1.0
+        else:
+            i = bisect_right(xs, w) - 1
+            f = (w - xs[i]) / (xs[i + 1] - xs[i])
+        c0 = b0[i] + (b0[i + 1] - b0[i]) * f
+        c1 = b1[i] + (b1[i + 1] - b1[i]) * f
+        c2 = b2[i] + (b2[i + 1] - b2[i]) * f
+        return c0 + te * (c1 + c2 * te) + self.rule.p_aux
 
     def _status(self, w, t, gear, on, ti, te, tb, p_batt, p_lo, p_hi) -> str:
         k = self._k
@@ -453,5 +511,13 @@ class OnlineEms:
         return Decision(True, ti, te, 0.0, nan_s, FALLBACK)
 
 
-__all__ = ["Decision", "MODES", "OnlineEms", "PARAMETERS", "Tuning", "derive_tuning", "synthetic_sweep",
-           "validate_params"]
+__all__ = [
+    "MODES",
+    "PARAMETERS",
+    "Decision",
+    "OnlineEms",
+    "Tuning",
+    "derive_tuning",
+    "synthetic_sweep",
+    "validate_params",
+]

@@ -61,7 +61,10 @@ def read_table(path: Path, columns: tuple[str, ...], optional: tuple[str, ...] =
 
 
 def parse_table(text: str, path: Path | str, columns: tuple[str, ...], optional: tuple[str, ...] = ()) -> Tables:
-    rows = list(csv.reader(io.StringIO(text)))
+    try:
+        rows = list(csv.reader(io.StringIO(text)))
+    except csv.Error as exc:  # e.g. a field longer than the csv module's limit
+        raise InputFileError(path, f"not a readable CSV table: {exc}") from None
     rows = [r for r in rows if any(c.strip() for c in r)]
     if not rows:
         raise InputFileError(path, "empty file (expected a header with " + ",".join(columns) + ")")
@@ -87,6 +90,21 @@ def parse_table(text: str, path: Path | str, columns: tuple[str, ...], optional:
     return out
 
 
+def _finite_float(raw: int | float) -> float | None:
+    """float(raw) when finite; None for NaN, inf and integers too large for a float."""
+    try:
+        value = float(raw)
+    except OverflowError:
+        return None
+    return value if math.isfinite(value) else None
+
+
+def _short(raw: object, limit: int = 60) -> str:
+    """repr(raw) cut to ``limit`` characters (a 400-digit integer stays readable)."""
+    text = repr(raw)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 class _Section:
     """Typed access to one YAML section with errors naming ``section.field``."""
 
@@ -110,9 +128,9 @@ class _Section:
         raw = self.data[key]
         if isinstance(raw, bool) or not isinstance(raw, (int, float)):
             raise InputFileError(self.path, f"expected a number, got {raw!r}", field=self._field(key))
-        value = float(raw)
-        if not math.isfinite(value):
-            raise InputFileError(self.path, f"{raw!r} is not finite", field=self._field(key))
+        value = _finite_float(raw)
+        if value is None:
+            raise InputFileError(self.path, f"{_short(raw)} is not a finite number", field=self._field(key))
         if positive and value <= 0:
             raise InputFileError(self.path, f"must be > 0, got {raw}", field=self._field(key))
         if non_negative and value < 0:
@@ -129,9 +147,10 @@ class _Section:
             raise InputFileError(self.path, f"expected {length} numbers, got {len(raw)}", field=self._field(key))
         out = []
         for v in raw:
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-                raise InputFileError(self.path, f"not a finite number: {v!r}", field=self._field(key))
-            out.append(float(v))
+            value = None if isinstance(v, bool) or not isinstance(v, (int, float)) else _finite_float(v)
+            if value is None:
+                raise InputFileError(self.path, f"not a finite number: {_short(v)}", field=self._field(key))
+            out.append(value)
         return out
 
     def file(self, key: str) -> Path:
@@ -407,6 +426,8 @@ def load_vehicle(spec: str | Path | None = None) -> Vehicle:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise InputFileError(path, f"invalid YAML: {exc}".replace("\n", " ")) from None
+    except (ValueError, RecursionError) as exc:  # an integer of > 4300 digits, nesting too deep
+        raise InputFileError(path, f"invalid YAML: {type(exc).__name__}: {str(exc)[:120]}") from None
     vehicle = vehicle_from_dict(data, path)
     if path.parent == DATA_DIR:
         object.__setattr__(vehicle, "source", f"builtin:{path.stem}")

@@ -76,7 +76,10 @@ class _Reader:
     def _number(value: object) -> float | None:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             return None
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer too large for a float
+            return None
         return value if math.isfinite(value) else None
 
     def __call__(self, key: str):
@@ -112,7 +115,7 @@ def _dispatch(section: Mapping, where: str, name: str, models: Mapping[str, Call
     if not isinstance(section, Mapping):
         raise InputFileError(where, "must be a mapping with 'model' and its parameters", field=name)
     model = section.get("model")
-    if model not in models:
+    if not isinstance(model, str) or model not in models:
         raise InputFileError(where, f"unknown model {model!r}; known models: {', '.join(sorted(models))}",
                              field=f"{name}.model")
     return models[model](section, where)

@@ -1,0 +1,62 @@
+"""Decision compute time of the online EMS (not a test): p50/p99/max of ``OnlineEms.decide`` over whole cycles.
+
+Run: ``cd /work/main && PYTHONPATH=. .venv/bin/python bench/bench_adaptive.py [--cycles nedc,wltc_class3b]
+[--repeat 5] [--json]``. Target: p99 < 50 us. Each cycle is run ``--repeat`` times in closed loop on the
+plant (``online_eval.simulate_online``); only the ``decide`` calls are timed (perf_counter around each),
+garbage collector left on, as in the node. The load average is printed: on a shared machine other
+processes inflate the tail (p99, max), not the median.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from hev_ems_ros.cycles import compute_demand, load_cycle
+from hev_ems_ros.online_eval import simulate_online
+from hev_ems_ros.strategies.adaptive import OnlineEms
+from hev_ems_ros.vehicle import load_vehicle
+
+INSIGHT = ROOT / ".." / "shared" / "vehicles" / "vehicle_insight.yaml"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cycles", default="nedc,wltc_class3b")
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--mode", default="adaptive", choices=("adaptive", "fixed"))
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    vehicles = [load_vehicle()] + ([load_vehicle(INSIGHT)] if INSIGHT.is_file() else [])
+    rows = []
+    for vehicle in vehicles:
+        ems = OnlineEms(vehicle, args.mode)
+        for cycle in args.cycles.split(","):
+            demand = compute_demand(load_cycle(cycle), vehicle)
+            simulate_online(vehicle, demand, ems)  # warm-up
+            times = np.concatenate([simulate_online(vehicle, demand, ems)[2].decide_s for _ in range(args.repeat)])
+            us = times * 1e6
+            rows.append({"vehicle": vehicle.name, "cycle": cycle, "mode": args.mode, "decisions": int(us.size),
+                         "p50_us": float(np.percentile(us, 50)), "p90_us": float(np.percentile(us, 90)),
+                         "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max())})
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    if args.json:
+        print(json.dumps({"load_avg_1min": load, "cpus": os.cpu_count(), "rows": rows}, indent=1))
+        return 0
+    print(f"OnlineEms.decide, {args.repeat} closed-loop runs per cycle; load average {load:.2f} on {os.cpu_count()} CPUs")
+    print(f"{'vehicle':20s} {'cycle':14s} {'n':>6s} {'p50 us':>7s} {'p90 us':>7s} {'p99 us':>7s} {'max us':>8s}")
+    for r in rows:
+        print(f"{r['vehicle']:20s} {r['cycle']:14s} {r['decisions']:6d} {r['p50_us']:7.1f} {r['p90_us']:7.1f} "
+              f"{r['p99_us']:7.1f} {r['max_us']:8.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

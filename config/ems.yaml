@@ -1,0 +1,39 @@
+# Parameters of the EMS node (hev_ems_ros/node.py; OnlineEms.PARAMETERS, docs/ONLINE_EMS.md), at their
+# defaults. hev-ems-node --ros-args --params-file config/ems.yaml   (written by tools/make_config.py)
+hev_ems:
+  ros__parameters:
+    use_sim_time: false
+    # vehicle: built-in name or YAML file (read-only)
+    vehicle: default
+    # strategy class module:Class with OnlineEms's interface ('' = OnlineEms; read-only)
+    core_class: ''
+    # online strategy: adaptive (s adapted to the SoE), fixed (constant s) or plan (follows an offline plan)
+    strategy: adaptive
+    # publish /diagnostics every this many demands (and on a status change) [1, 1000000]
+    diagnostics_period_steps: 100
+    # SoE the adaptation holds; 0: the SoE at reset (the run's start) [0.0, 1.0]
+    soe_target: 0.0
+    # nominal equivalence factor; 0: derived from the vehicle (charge-sustaining s of a synthetic steady-speed sweep) [0.0, 100.0]
+    s0: 0.0
+    # equivalence factor of strategy fixed; 0: s0 [0.0, 100.0]
+    s_fixed: 0.0
+    # closed-loop time constant of the proportional SoE feedback, s (Kp = E_max / (G tau), G = -dP_batt/ds of the sweep) [1.0, 1000000.0]
+    time_constant_s: 60.0
+    # integral time T_i of the SoE feedback, s (Ki = Kp / T_i); 0: no integral [0.0, 10000000.0]
+    integral_time_s: 10000.0
+    # lower bound of the adapted s, relative to s0 [0.0, 1.0]
+    s_min_rel: 0.7
+    # upper bound of the adapted s, relative to s0 [1.0, 10.0]
+    s_max_rel: 1.5
+    # width of the SoE guard band inside each SoE limit [0.0, 0.5]
+    guard_band_soe: 0.05
+    # s is multiplied by (1 + gain x^2) at depth x in [0, 1] of the lower band (divided near the upper limit) [0.0, 100.0]
+    guard_gain: 1.0
+    # lower the SoE target by this times the SoE a stop from the current vehicle speed would regain (0: constant target) [0.0, 3.0]
+    regen_anticipation: 0.65
+    # fraction of the plant's battery power limits kept free [0.0, 0.5]
+    battery_margin: 0.03
+    # fallback: charging power at a full-band SoE deficit, as a fraction of the battery's charge power limit [0.0, 1.0]
+    fallback_charge_rel: 0.1
+    # allow the engine to stop (false: always on, the paper's case 1)
+    engine_onoff: true

@@ -1,0 +1,164 @@
+"""Offline check and replay of recorded runs (no ROS needed: the committed reference bag)."""
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hev_ems_ros import cli
+from hev_ems_ros.bag import BagReader
+from hev_ems_ros.check import check_bag, load_recording
+from hev_ems_ros.offline import TRAJECTORY_COLUMNS
+from hev_ems_ros.replay import replay_bag
+
+REPO = Path(__file__).resolve().parents[1]
+REFERENCE = REPO / "bags" / "reference_nedc_short.mcap"
+FIELDS = ("fuel_g", "fuel_l_per_100km", "fuel_corrected_l_per_100km", "soe_final", "soe_min", "soe_max", "cpu_s",
+          "engine_on_fraction", "feasible")
+
+
+@pytest.fixture(scope="module")
+def reference():
+    if not REFERENCE.is_file():
+        pytest.skip(f"{REFERENCE} missing (tools/make_reference_bag.py writes it)")
+    return REFERENCE
+
+
+@pytest.fixture(scope="module")
+def checked(reference, tmp_path_factory):
+    out = tmp_path_factory.mktemp("check")
+    return check_bag(reference, plot=out / "c.png", export_dir=out / "csv"), out
+
+
+def test_check_reports_ems_against_the_optimum(checked):
+    data, _ = checked
+    assert set(data["results"]) == {"pmp", "cvx", "dp"}
+    for key in FIELDS:
+        assert key in data["ems"], key
+        for r in data["results"].values():
+            assert key in r, key
+    assert data["cycle"] == "nedc" and data["truncation"]["complete"]
+    assert data["truncation"]["steps_recorded"] == 300 and not data["truncation"]["file_truncated"]
+    # the recorded run on the plant: re-simulating its commands reproduces every recorded state
+    c = data["consistency"]
+    assert c["resim_soe_max_abs_diff"] < 1e-12 and abs(c["resim_fuel_diff_g"]) < 1e-9
+    assert c["resim_flag_mismatches"] == 0 and c["replies_missing"] == 0
+    assert c["demand_torque_max_abs_diff_nm"] < 1e-9
+    # the score is that of the recorded states
+    states = BagReader(REFERENCE).columns("/hev/state")
+    assert data["ems"]["fuel_g"] == pytest.approx(states["fuel_total_g"][-1], rel=1e-9)
+    assert data["ems"]["soe_final"] == states["soe"][-1]
+    dp = data["results"]["dp"]["fuel_corrected_g"]
+    assert data["gap_to_dp_pct"] == pytest.approx(100 * (data["ems"]["fuel_corrected_g"] - dp) / dp)
+    assert data["gap_to_dp_pct"] > -1.0  # nothing beats DP beyond its grid tolerance
+    assert data["fallback_steps"] == 0
+
+
+def test_check_plot_and_export(checked):
+    data, out = checked
+    assert (out / "c.png").stat().st_size > 10_000
+    ems_csv = out / "csv" / "nedc_ems.csv"
+    assert str(ems_csv) in data["exported"]
+    with ems_csv.open() as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == TRAJECTORY_COLUMNS and len(rows) == 301
+    assert float(rows[-1][-1]) == pytest.approx(data["ems"]["soe_final"], abs=1e-7)
+
+
+def _loads(text):
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def _rechunked(src, dst, chunk_size=2048):
+    """A copy of a recording written in small chunks (so that a cut keeps some of them)."""
+    from hev_ems_ros.bag import BagWriter
+
+    reader = BagReader(src)
+    info = reader.run_info()
+    with BagWriter(dst, chunk_size=chunk_size, flush_interval_s=None) as w:
+        w.write_run_info({k: v for k, v in info.vehicle_files.items()}, info.cycle_csv, info.params,
+                         cycle_name=info.cycle_name, vehicle_name=info.vehicle_name,
+                         vehicle_main=info.vehicle_main, extra={k: _loads(v) for k, v in info.extra.items()})
+        for m in reader.messages():
+            w.write(m.topic, m.type_name, m.data, m.log_time_ns)
+
+
+def test_check_of_a_bag_cut_short(reference, tmp_path):
+    full = tmp_path / "full.mcap"
+    _rechunked(reference, full)
+    assert load_recording(full).steps == 300
+    cut = tmp_path / "cut.mcap"
+    data = full.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    rec = load_recording(cut)
+    assert rec.truncated_file and 0 < rec.steps < 300
+    assert rec.demand.steps == rec.steps
+    result = check_bag(cut, methods=("pmp",))
+    t = result["truncation"]
+    assert t["file_truncated"] and not t["complete"] and t["steps_recorded"] == rec.steps
+    assert t["steps_planned"] == 300
+    assert result["consistency"]["resim_soe_max_abs_diff"] < 1e-12
+
+
+def test_replay_reproduces_the_recorded_commands(reference):
+    r = replay_bag(reference)
+    assert r["compared_steps"] == 300
+    assert r["max_abs_torque_diff_nm"] == 0.0 and r["engine_on_mismatches"] == 0, r
+    assert r["reproduced"]
+    closed = replay_bag(reference, closed_loop=True)
+    assert closed["soe_max_abs_diff"] == 0.0 and abs(closed["fuel_diff_g"]) < 1e-9 and closed["reproduced"]
+
+
+def test_replay_notices_a_different_strategy(reference, tmp_path):
+    from hev_ems_ros.strategies.adaptive import OnlineEms
+
+    class Stiffer(OnlineEms):
+        def __init__(self, vehicle, mode="adaptive", params=None, plan=None):
+            super().__init__(vehicle, mode, {**(params or {}), "time_constant_s": 20.0}, plan)
+
+    r = replay_bag(reference, core_factory=Stiffer)
+    assert not r["reproduced"] and r["max_abs_torque_diff_nm"] > 1e-3 and r["worst_step"] is not None
+
+
+def test_check_and_replay_commands(reference, tmp_path, capsys):
+    assert cli.main(["check", str(reference), "--json", "--method", "pmp"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert "ems" in data and "pmp" in data["results"] and "dp" not in data["results"]
+    assert cli.main(["replay", str(reference)]) == 0
+    assert "reproduced exactly" in capsys.readouterr().out
+    assert cli.main(["replay", str(reference), "--json", "--closed-loop"]) == 0
+    assert json.loads(capsys.readouterr().out)["closed_loop"] is True
+
+
+def test_check_of_a_file_that_is_not_a_recording(tmp_path, capsys):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    assert cli.main(["check", str(junk)]) == 2
+    err = capsys.readouterr().err
+    assert "junk.mcap" in err and "Traceback" not in err
+    other = REPO.parent / "shared" / "bags" / "talker.mcap"
+    if other.is_file():  # a rosbag2 recording of something else: no run information
+        shutil.copy(other, tmp_path / "talker.mcap")
+        assert cli.main(["check", str(tmp_path / "talker.mcap")]) == 2
+        assert "run information" in capsys.readouterr().err
+
+
+def test_applied_controls_use_the_state_on_fallback_steps(reference):
+    from hev_ems_ros.check import applied_controls
+    from hev_ems_ros.plant import FALLBACK
+
+    rec = load_recording(reference)
+    rec.states["flags"] = rec.states["flags"].copy()
+    rec.states["flags"][5] |= FALLBACK
+    rec.commands["motor_torque_nm"] = rec.commands["motor_torque_nm"].copy()
+    rec.commands["motor_torque_nm"][5] = 1e6  # what the EMS said; the sim applied the fallback
+    controls = applied_controls(rec)
+    assert controls.motor_torque_nm[5] == rec.states["motor_torque_nm"][5]
+    assert np.array_equal(controls.motor_torque_nm[6:], rec.commands["motor_torque_nm"][6:])
