@@ -47,6 +47,16 @@ plant requires. The target is then met to rounding on the convex model.
 Variant ``battery_losses=True``: H = P_fuel + s OCV i(P_batt), i from Eq. 7 with the frozen R;
 minimised over T_e by projected Newton steps from the lossless optimum (H stays convex in T_e).
 
+Piecewise model (``ConvexModel`` with two-branch fits, the default; convex_model.py): P_fuel and P_e
+are each the max of convex quadratic pieces, so H_on(T_e) is a convex piecewise quadratic. Its
+minimum on [T_lo, T_hi] is at a breakpoint or, inside a region where pieces (i, j) are active, at
+Eq. 28 written for that pair. The rule therefore evaluates H_on (with the max) at the clipped Eq. 28
+point of every pair (fuel piece i, electric piece j), at the breakpoints (piece crossings, T_e = 0,
+both ends) and keeps the smallest: exact, closed form, a few candidates per step. With one piece
+each the rule is the paper's, operation for operation. Battery-loss variant with pieces: the
+optimality condition is the lossless one at s_eff = s OCV di/dP, iterated (fixed point) from the
+lossless optimum.
+
 The per-step rule exists twice: ``pmp_decide`` (numpy, whole arrays) and ``ScalarPmpRule.decide``
 (pure Python, one step, for the online EMS); tests pin them together.
 """
@@ -59,7 +69,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..convex_model import ConvexModel, fit_convex_model
+from ..convex_model import ConvexModel, fit_convex_model, max_of_pieces
 from ..errors import InfeasibleError, SolverError, UserError
 from ..plant import Controls
 from ..vehicle.model import Vehicle
@@ -105,6 +115,85 @@ class PmpSteps:
     p_aux_w: float
     ocv_v: float
     r_ohm: float
+    fp: np.ndarray | None = None  # fuel pieces (P_f, 3, N), c0 at idle where the engine cannot drive
+    ep: np.ndarray | None = None  # electric pieces (P_e, 3, N)
+    multi: "_Multi | None" = None  # s-independent data of the piecewise rule (None: one piece each)
+
+    def elec_power(self, te: np.ndarray) -> np.ndarray:
+        """Modelled P_e(T_e) of every step (the max of the electric pieces), W, without P_aux."""
+        return max_of_pieces(self.ep, te)
+
+
+@dataclass
+class _Multi:
+    """Piecewise rule: Eq. 28's s-free parts per fuel piece and the breakpoint candidates."""
+
+    fp: np.ndarray  # (P_f, 3, n)
+    ep: np.ndarray  # (P_e, 3, n)
+    n0: np.ndarray  # (P_f, n): 2 k c2_i T_dem + k c1_i
+    d0: np.ndarray  # (P_f, n): k^2 c2_i
+    bp_te: np.ndarray  # (B, n) breakpoints inside [lo, hi] (ends, T_e = 0, piece crossings)
+    bp_f: np.ndarray  # (B, n) fuel power there
+    bp_p: np.ndarray  # (B, n) P_batt there
+
+    def take(self, sel) -> "_Multi":
+        return _Multi(self.fp[:, :, sel], self.ep[:, :, sel], self.n0[:, sel], self.d0[:, sel], self.bp_te[:, sel],
+                      self.bp_f[:, sel], self.bp_p[:, sel])
+
+
+def _roots(a, b, c):
+    """Both real roots of a x^2 + b x + c = 0 (NaN where none; the linear root twice when a = 0)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        disc = b * b - 4.0 * a * c
+        q = -0.5 * (b + np.where(b >= 0.0, 1.0, -1.0) * np.sqrt(np.where(disc >= 0.0, disc, np.nan)))
+        quad = a != 0.0
+        r1 = np.where(quad, q / np.where(quad, a, 1.0), np.where(b != 0.0, -c / np.where(b != 0.0, b, 1.0), np.nan))
+        r2 = np.where(quad, np.where(q != 0.0, c / np.where(q != 0.0, q, 1.0), 0.0), r1)
+    return r1, r2
+
+
+def _multi_data(fp, ep, t_dem, lo, hi, ti_max, k: float, pa: float) -> _Multi:
+    n0 = np.stack([2.0 * k * fp[i, 2] * t_dem + k * fp[i, 1] for i in range(fp.shape[0])])
+    d0 = np.stack([k * k * fp[i, 2] for i in range(fp.shape[0])])
+    cands = [lo, hi, np.zeros_like(lo)]
+    for pieces, to_te in ((fp, lambda x: (t_dem - x) / k), (ep, lambda x: x)):
+        for i in range(pieces.shape[0]):
+            for j in range(i + 1, pieces.shape[0]):
+                d = pieces[i] - pieces[j]
+                for r in _roots(d[2], d[1], d[0]):
+                    cands.append(np.where(np.isfinite(r), to_te(r), lo))
+    bp = np.minimum(np.maximum(np.stack(cands), lo), hi)
+    ti = np.minimum(t_dem - k * bp, ti_max)
+    return _Multi(fp, ep, n0, d0, bp, max_of_pieces(fp, ti), max_of_pieces(ep, bp) + pa)
+
+
+def _best_on_multi(mu: _Multi, t_dem, lo, hi, ti_max, k: float, pa: float, s):
+    """argmin of H_on = P_fuel(T_dem - k T_e) + s P_batt(T_e) over [lo, hi] for piecewise models (exact).
+
+    ``s`` scalar or per step. Candidates: Eq. 28 of every (fuel, electric) pair, clipped; then the
+    breakpoints. The first smallest wins (so ties keep the Eq. 28 point).
+    """
+    cands = []
+    for i in range(mu.fp.shape[0]):
+        for j in range(mu.ep.shape[0]):
+            cands.append(np.minimum(np.maximum(_te_star(mu.n0[i], mu.d0[i], mu.ep[j, 1], mu.ep[j, 2], s), lo), hi))
+    te = np.stack(cands)
+    ti = np.minimum(t_dem - k * te, ti_max)
+    h = max_of_pieces(mu.fp, ti) + s * (max_of_pieces(mu.ep, te) + pa)
+    h_all = np.concatenate([h, mu.bp_f + s * mu.bp_p])
+    te_all = np.concatenate([te, mu.bp_te])
+    idx = np.argmin(h_all, axis=0)
+    return np.take_along_axis(te_all, idx[None, :], axis=0)[0]
+
+
+def _best_on_multi_losses(mu: _Multi, t_dem, lo, hi, ti_max, k, pa, s, ocv, r):
+    """Battery-loss variant: fixed point of the lossless rule at s_eff = s OCV di/dP (module docstring)."""
+    te = _best_on_multi(mu, t_dem, lo, hi, ti_max, k, pa, s)
+    for _ in range(NEWTON_STEPS):
+        p = max_of_pieces(mu.ep, te) + pa
+        s_eff = s * ocv / np.sqrt(np.maximum(ocv * ocv - 4.0 * r * p, 1e-12))
+        te = _best_on_multi(mu, t_dem, lo, hi, ti_max, k, pa, s_eff)
+    return te
 
 
 def battery_power_limits_w(model: ConvexModel) -> tuple[float, float]:
@@ -127,6 +216,7 @@ def _larger_root(b0, b1, b2, p):
 
 
 def _battery_torque_bounds(model: ConvexModel, b0, b1, b2, window_w=None):
+    """(T_lo, T_hi) where the quadratic's P_batt is inside the window, on its increasing branch."""
     p_lo, p_hi = battery_power_limits_w(model) if window_w is None else window_w
     pa = model.accessory_power_w
     hi, hi_ok = _larger_root(b0, b1, b2, p_hi - pa)
@@ -136,6 +226,26 @@ def _battery_torque_bounds(model: ConvexModel, b0, b1, b2, window_w=None):
     lo, lo_ok = _larger_root(b0, b1, b2, p_lo - pa)
     lo = np.where(lo_ok, lo, -np.inf)
     return lo, hi
+
+
+def _battery_torque_bounds_pieces(model: ConvexModel, ep, window_w=None):
+    """The same for the max of pieces: P <= p iff every piece is, P >= p iff one is (min of the bounds)."""
+    lo, hi = _battery_torque_bounds(model, ep[0, 0], ep[0, 1], ep[0, 2], window_w)
+    for j in range(1, ep.shape[0]):
+        lo_j, hi_j = _battery_torque_bounds(model, ep[j, 0], ep[j, 1], ep[j, 2], window_w)
+        lo, hi = np.minimum(lo, lo_j), np.minimum(hi, hi_j)
+    return lo, hi
+
+
+def _invert_pieces(ep, p):
+    """Smallest T on the increasing side with max_j piece_j(T) = p (min of the pieces' larger roots)."""
+    best, any_ok = None, False
+    for j in range(ep.shape[0]):
+        r, ok = _larger_root(ep[j, 0], ep[j, 1], ep[j, 2], p)
+        if ok:
+            best = float(r) if best is None else min(best, float(r))
+            any_ok = True
+    return best, any_ok
 
 
 def step_limits(model: ConvexModel, shaft_speed_radps, gear, vehicle: Vehicle | None = None):
@@ -176,10 +286,13 @@ def prepare_steps(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear,
                                      np.asarray(shaft_torque_nm, dtype=float), np.asarray(gear))
     k = model.speed_ratio_to_engine
     a0, a1, a2, b0, b1, b2 = model.coefficients(w)
-    a0_idle = float(model.coefficients(model.engine_idle_speed_radps)[0])
     ti_max, m_lo, m_hi, can_drive = step_limits(model, w, gear, vehicle)
-    a0 = np.where(can_drive, a0, a0_idle)
-    bat_lo, bat_hi = _battery_torque_bounds(model, b0, b1, b2, battery_window_w)
+    fp = model.fuel_pieces_at(w)
+    fp[:, 0] = np.where(can_drive, fp[:, 0], model.fuel_pieces_at(model.engine_idle_speed_radps)[:, 0, None])
+    ep = model.electric_pieces_at(w)
+    single = model.single_quadratic
+    a0 = fp[0, 0] if single else np.max(fp[:, 0], axis=0)  # fuel at T_i = 0 (idle's where it cannot drive)
+    bat_lo, bat_hi = _battery_torque_bounds_pieces(model, ep, battery_window_w)
     e_lo = np.maximum(m_lo, bat_lo)
     e_hi = np.minimum(m_hi, bat_hi)
     standstill = (w <= 0.0) | (gear <= 0)
@@ -198,12 +311,15 @@ def prepare_steps(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear,
     te_brake = np.minimum(np.maximum(te_full, e_lo), 0.0)
     te_brake = np.where(standstill, 0.0, te_brake)
     pa = model.accessory_power_w
+    if single:  # the paper's rule: a, b are the pieces
+        a1, a2, b0, b1, b2 = fp[0, 1], fp[0, 2], ep[0, 0], ep[0, 1], ep[0, 2]
+    multi = None if single else _multi_data(fp, ep, t, lo, hi, ti_max, k, pa)
     return PmpSteps(k_em=k, w=w, t_dem=t, a0=a0, a1=a1, a2=a2, b0=b0, b1=b1, b2=b2, standstill=standstill,
                     braking=braking, traction=traction, te_lo=lo, te_hi=hi, on_ok=on_ok, te_off=te_off,
                     off_ok=off_ok, te_brake=te_brake, ti_max=ti_max,
                     n0=2.0 * k * a2 * t + k * a1, d0=k * k * a2,
-                    p_off=b0 + te_off * (b1 + b2 * te_off) + pa, p_brake=b0 + te_brake * (b1 + b2 * te_brake) + pa,
-                    p_aux_w=pa, ocv_v=model.ocv_v, r_ohm=model.r_ohm)
+                    p_off=max_of_pieces(ep, te_off) + pa, p_brake=max_of_pieces(ep, te_brake) + pa,
+                    p_aux_w=pa, ocv_v=model.ocv_v, r_ohm=model.r_ohm, fp=fp, ep=ep, multi=multi)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -271,15 +387,20 @@ def _newton_losses(st: PmpSteps, s: float, te: np.ndarray) -> np.ndarray:
 def decide_steps(st: PmpSteps, s: float, engine_onoff: bool = True, battery_losses: bool = False):
     """(engine_on, T_i, T_e, T_brake, P_batt) for all steps at equivalence factor ``s``."""
     k = st.k_em
-    te_on = np.minimum(np.maximum(_te_star(st.n0, st.d0, st.b1, st.b2, s), st.te_lo), st.te_hi)
-    if battery_losses:
-        te_on = _newton_losses(st, s, te_on)
+    if st.multi is None:
+        te_on = np.minimum(np.maximum(_te_star(st.n0, st.d0, st.b1, st.b2, s), st.te_lo), st.te_hi)
+        if battery_losses:
+            te_on = _newton_losses(st, s, te_on)
+    elif battery_losses:
+        te_on = _best_on_multi_losses(st.multi, st.t_dem, st.te_lo, st.te_hi, st.ti_max, k, st.p_aux_w, s,
+                                      st.ocv_v, st.r_ohm)
+    else:
+        te_on = _best_on_multi(st.multi, st.t_dem, st.te_lo, st.te_hi, st.ti_max, k, st.p_aux_w, s)
     ti_on = np.minimum(st.t_dem - k * te_on, st.ti_max)
-    p_on = st.b0 + te_on * (st.b1 + st.b2 * te_on) + st.p_aux_w
+    p_on = max_of_pieces(st.ep, te_on) + st.p_aux_w
     p_off = st.p_off
     if engine_onoff:
-        h_on = st.a0 + ti_on * (st.a1 + st.a2 * ti_on) + _hamiltonian_electric(p_on, s, st.ocv_v, st.r_ohm,
-                                                                                 battery_losses)
+        h_on = max_of_pieces(st.fp, ti_on) + _hamiltonian_electric(p_on, s, st.ocv_v, st.r_ohm, battery_losses)
         h_off = np.where(st.off_ok, _hamiltonian_electric(p_off, s, st.ocv_v, st.r_ohm, battery_losses), np.inf)
         on_trac = (h_on <= h_off) | ~st.off_ok
         # s-independent cases: the electric part is the same on and off, on costs a0
@@ -325,6 +446,13 @@ class ScalarPmpRule:
         self.p_aux = float(model.accessory_power_w)
         self.p_lo, self.p_hi = battery_power_limits_w(model)
         self.a0_idle = self._interp(self.coef[0], self.w_idle)
+        # the model's pieces (one each: the paper's rule above, unchanged)
+        self.multi = not model.single_quadratic
+        self.fpieces = [[[float(v) for v in model.fuel_pieces[i, :, j]] for j in range(3)]
+                        for i in range(model.fuel_pieces.shape[0])]
+        self.epieces = [[[float(v) for v in model.electric_pieces[i, :, j]] for j in range(3)]
+                        for i in range(model.electric_pieces.shape[0])]
+        self.fc0_idle = [self._interp(pc[0], self.w_idle) for pc in self.fpieces]
         if vehicle is not None:
             self._t_eng = vehicle.engine.max_torque.scalar
             self._m_lo = vehicle.machine.min_torque.scalar
@@ -364,6 +492,8 @@ class ScalarPmpRule:
         ``battery_window_w``: (P_lo, P_hi) of P_batt instead of the frozen battery's (as ``pmp_decide``).
         """
         p_lo, p_hi = (self.p_lo, self.p_hi) if battery_window_w is None else battery_window_w
+        if self.multi:
+            return self._decide_multi(w, t_dem, gear, s, engine_onoff, p_lo, p_hi)
         k = self.k
         c = self.coef
         it = self._interp
@@ -418,6 +548,111 @@ class ScalarPmpRule:
                     return False, 0.0, te_off, 0.0
         return True, ti_on, te_on, 0.0
 
+    # --- piecewise model: ``_best_on_multi`` in pure Python, the same operations in the same order
+
+    @staticmethod
+    def _pmax(pieces, x: float) -> float:
+        c0, c1, c2 = pieces[0]
+        out = c0 + x * (c1 + c2 * x)
+        for c0, c1, c2 in pieces[1:]:
+            v = c0 + x * (c1 + c2 * x)
+            if v > out:
+                out = v
+        return out
+
+    @staticmethod
+    def _roots_scalar(a: float, b: float, c: float) -> tuple[float, float]:
+        nan = math.nan
+        disc = b * b - 4.0 * a * c
+        if a != 0.0:
+            if disc < 0.0:
+                return nan, nan
+            q = -0.5 * (b + (1.0 if b >= 0.0 else -1.0) * math.sqrt(disc))
+            return q / a, (c / q if q != 0.0 else 0.0)
+        r = -c / b if b != 0.0 else nan
+        return r, r
+
+    def _piece_bounds(self, b0: float, b1: float, b2: float, p_lo: float, p_hi: float) -> tuple[float, float]:
+        r = self._root(b0, b1, b2, p_hi - self.p_aux)
+        if r is None:
+            hi = math.inf if (b2 == 0.0 and b1 <= 0.0) else (-b1 / (2.0 * b2) if b2 > 0.0 else math.inf)
+        else:
+            hi = r
+        r = self._root(b0, b1, b2, p_lo - self.p_aux)
+        return (-math.inf if r is None else r), hi
+
+    def _decide_multi(self, w: float, t_dem: float, gear: int, s: float, engine_onoff: bool, p_lo: float,
+                      p_hi: float) -> tuple[bool, float, float, float]:
+        k, it, pa = self.k, self._interp, self.p_aux
+        can_drive = gear > 0 and 0.0 < w <= self.w_max
+        fp = [(it(pc[0], w) if can_drive else c0i, it(pc[1], w), it(pc[2], w))
+              for pc, c0i in zip(self.fpieces, self.fc0_idle)]
+        ep = [(it(pc[0], w), it(pc[1], w), it(pc[2], w)) for pc in self.epieces]
+        w_e = k * w
+        if w_e > self.wm_max:
+            m_lo = m_hi = 0.0
+        else:
+            m_lo, m_hi = min(self._m_lo(w_e), 0.0), max(self._m_hi(w_e), 0.0)
+        if can_drive:
+            ti_max = max(self._t_eng(min(max(w, self.w_idle), self.w_max)) if self._vehicle else self._t_eng(w), 0.0)
+        else:
+            ti_max = 0.0
+        a0 = max(c[0] for c in fp)
+        bat_lo, bat_hi = self._piece_bounds(*ep[0], p_lo, p_hi)
+        for c in ep[1:]:
+            lo_j, hi_j = self._piece_bounds(*c, p_lo, p_hi)
+            bat_lo, bat_hi = min(bat_lo, lo_j), min(bat_hi, hi_j)
+        e_lo, e_hi = max(m_lo, bat_lo), min(m_hi, bat_hi)
+        te_full = t_dem / k
+        standstill = w <= 0.0 or gear <= 0
+        if standstill or t_dem < 0.0:
+            on = (not engine_onoff) or a0 <= 0.0
+            te = 0.0 if standstill else min(max(te_full, e_lo), 0.0)
+            return on, 0.0, te, min(t_dem - k * te, 0.0)
+        tol = 1e-9 * max(1.0, abs(te_full))
+        off_ok = e_lo - tol <= te_full <= e_hi + tol
+        te_off = min(max(te_full, e_lo), e_hi)
+        lo = max(e_lo, (t_dem - ti_max) / k)
+        hi = min(e_hi, te_full)
+        if lo > hi + tol:  # beyond engine + machine + battery
+            hi = min(e_hi, te_full)
+            lo = hi
+        else:
+            lo = min(lo, hi)
+        pmax = self._pmax
+        best_h, te_on = math.inf, lo
+        for c0, c1, c2 in fp:  # Eq. 28 of every (fuel, electric) pair, clipped
+            n0, d0 = 2.0 * k * c2 * t_dem + k * c1, k * k * c2
+            for _, b1, b2 in ep:
+                num, den = n0 - s * b1, 2.0 * (d0 + s * b2)
+                te = num / den if den > 0.0 else (math.inf if num >= 0.0 else -math.inf)
+                te = min(max(te, lo), hi)
+                ti = min(t_dem - k * te, ti_max)
+                h = pmax(fp, ti) + s * (pmax(ep, te) + pa)
+                if h < best_h:
+                    best_h, te_on = h, te
+        bps = [lo, hi, 0.0]  # breakpoints: ends, T_e = 0, piece crossings
+        for pieces, fuel in ((fp, True), (ep, False)):
+            for i in range(len(pieces)):
+                for j in range(i + 1, len(pieces)):
+                    d = [pieces[i][n] - pieces[j][n] for n in range(3)]
+                    for r in self._roots_scalar(d[2], d[1], d[0]):
+                        bps.append(lo if r != r else ((t_dem - r) / k if fuel else r))
+        for bp in bps:
+            te = min(max(bp, lo), hi)
+            ti = min(t_dem - k * te, ti_max)
+            h = pmax(fp, ti) + s * (pmax(ep, te) + pa)
+            if h < best_h:
+                best_h, te_on = h, te
+        ti_on = min(t_dem - k * te_on, ti_max)
+        if engine_onoff:
+            h_on = pmax(fp, ti_on) + s * (pmax(ep, te_on) + pa)
+            if off_ok:
+                p_off = pmax(ep, te_off) + pa
+                if h_on > s * p_off:
+                    return False, 0.0, te_off, 0.0
+        return True, ti_on, te_on, 0.0
+
 
 # ---------------------------------------------------------------------------------------------
 # equivalence factor
@@ -442,6 +677,8 @@ class _SoeModel:
                    ("n0", "d0", "b0", "b1", "b2", "a0", "a1", "a2", "t_dem", "te_lo", "te_hi", "p_off", "off_ok",
                     "ti_max")}
         self._c["h_off_p"] = np.where(self._c["off_ok"], self._c["p_off"], np.inf)
+        self._fp, self._ep = steps.fp[:, :, tr], steps.ep[:, :, tr]
+        self._mu = None if steps.multi is None else steps.multi.take(tr)
         self._c["w"] = steps.ocv_v * self.dt[tr] / energy_j
         self._k_ocv2 = steps.ocv_v * steps.ocv_v
         self._4r = 4.0 * steps.r_ohm
@@ -464,11 +701,15 @@ class _SoeModel:
             return self.evaluate(s)[0]
         self.calls += 1
         c = self._c
-        te = np.minimum(np.maximum(_te_star(c["n0"], c["d0"], c["b1"], c["b2"], s), c["te_lo"]), c["te_hi"])
-        p = c["b0"] + te * (c["b1"] + c["b2"] * te) + self.st.p_aux_w
+        if self._mu is None:
+            te = np.minimum(np.maximum(_te_star(c["n0"], c["d0"], c["b1"], c["b2"], s), c["te_lo"]), c["te_hi"])
+        else:
+            te = _best_on_multi(self._mu, c["t_dem"], c["te_lo"], c["te_hi"], c["ti_max"], self.st.k_em,
+                                self.st.p_aux_w, s)
+        p = max_of_pieces(self._ep, te) + self.st.p_aux_w
         if self.onoff:
             ti = np.minimum(c["t_dem"] - self.st.k_em * te, c["ti_max"])
-            h_on = c["a0"] + ti * (c["a1"] + c["a2"] * ti) + s * p
+            h_on = max_of_pieces(self._fp, ti) + s * p
             with np.errstate(invalid="ignore"):
                 off = h_on > s * c["h_off_p"]  # NaN (s = 0, off infeasible) compares False: on
             p = np.where(off, c["p_off"], p)
@@ -548,7 +789,7 @@ def _switch(st: PmpSteps, sm: _SoeModel, r1, r2, target: float, time_s: np.ndarr
     ocv, r = st.ocv_v, st.r_ohm
     i_need = need * sm.e / (ocv * dt_s[m])
     p_e = ocv * i_need - r * i_need * i_need - st.p_aux_w
-    t_m, ok = _larger_root(st.b0[m], st.b1[m], st.b2[m], p_e)
+    t_m, ok = _invert_pieces(st.ep[:, :, m], p_e)
     lo_m, hi_m = min(te1[m], te2[m]), max(te1[m], te2[m])
     te_m = float(np.clip(t_m, lo_m, hi_m)) if ok else (te1[m] if theta >= 0.5 else te2[m])
     if st.traction[m]:
@@ -610,7 +851,7 @@ def _plant_battery_window(vehicle: Vehicle, model: ConvexModel, st: PmpSteps, te
     The window is the frozen one intersected with the plant's power limits at the step's model SoE,
     less a ``PLANT_WINDOW_MARGIN`` and less the fit error of P_e at the commanded torque.
     """
-    p_fit = st.b0 + te * (st.b1 + st.b2 * te)
+    p_fit = st.elec_power(te)
     p_true = vehicle.machine.electric_power_w(st.k_em * st.w, te)
     p_lo_pl, p_hi_pl = vehicle.battery.power_limits_w(soe_start)
     pb = p_true + st.p_aux_w
@@ -628,7 +869,7 @@ def _plant_battery_window(vehicle: Vehicle, model: ConvexModel, st: PmpSteps, te
 
 def _soe_trajectory(st: PmpSteps, sm: _SoeModel, te: np.ndarray, soe0: float) -> np.ndarray:
     """SoE at the START of each step and at the end of the last on the convex model (N + 1 values)."""
-    p = st.b0 + te * (st.b1 + st.b2 * te) + st.p_aux_w
+    p = st.elec_power(te) + st.p_aux_w
     return np.concatenate([[soe0], soe0 - np.cumsum(sm.dsoe(p))])
 
 

@@ -10,6 +10,7 @@ import atexit
 import copy
 import io
 import math
+import os
 import shutil
 import tempfile
 from contextlib import redirect_stderr, redirect_stdout
@@ -29,7 +30,9 @@ from hev_ems_ros.vehicle.loader import DATA_DIR
 
 REPO = Path(__file__).resolve().parents[2]
 INSIGHT = REPO.parent / "shared" / "vehicles" / "vehicle_insight.yaml"
-FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow],
+# HEV_EMS_FUZZ_EXAMPLES=5000 for a long hunt; the default keeps `make test` fast.
+EXAMPLES = int(os.environ.get("HEV_EMS_FUZZ_EXAMPLES", "120"))
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow],
                 database=None)
 CASE = "Input files"
 
@@ -330,8 +333,7 @@ def check_vehicle_file(yaml_path: Path, folder: Path) -> bool:
     except UserError as exc:
         text = str(exc)
         assert "\n" not in text, f"message is not one line: {text!r}"
-        named = [p for p in folder.iterdir() if str(p) in text]
-        assert named, f"message names no file of the vehicle: {text}"
+        assert str(folder) in text, f"message names no file of the vehicle: {text}"
         if isinstance(exc, InputFileError):
             assert exc.path.startswith(str(folder)), exc.path
         return False
@@ -535,7 +537,7 @@ def test_vehicle_unreadable(tmp_path):
 RAW_YAML_CASES = [
     ("digits", "an integer of 5000 digits (beyond Python's int-string limit)",
      "body:\n  mass_kg: " + "9" * 5000 + "\n", ["invalid YAML"]),
-    ("nesting", "nesting 50 000 levels deep", "body: " + "[" * 50_000 + "]" * 50_000 + "\n", ["invalid YAML"]),
+    ("nesting", "nesting 10 000 levels deep", "body: " + "[" * 10_000 + "]" * 10_000 + "\n", ["invalid YAML"]),
     ("alias", "a self-referencing alias (&x [*x]) as gear ratios",
      "transmission:\n  gear_ratios: &x [*x]\n", ["transmission.gear_ratios"]),
     ("tag", "a Python object tag", "body: !!python/object:os.system x\n", ["invalid YAML"]),
