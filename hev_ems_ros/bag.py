@@ -18,6 +18,7 @@ read up to their last complete chunk (``truncated``, ``truncated_at``); messages
 """
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -235,6 +236,11 @@ class BagWriter:
         self.path = Path(path)
         if self.path.is_dir():
             raise UserError(f"cannot write bag {self.path}: it is a directory")
+        for parent in self.path.parents:
+            if parent.exists():
+                if not parent.is_dir():
+                    raise UserError(f"cannot write bag {self.path}: {parent} is not a directory")
+                break
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             raw = open(self.path, "wb", buffering=0)  # noqa: SIM115 (closed in close())
@@ -248,7 +254,6 @@ class BagWriter:
             raise UserError(f"unknown bag compression {compression!r} (zstd, lz4, none)") from None
         self._file = _DirectFile(raw)
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=kind)
-        self._writer.start(profile="ros2", library="hev-ems bag.py (mcap python)")
         self._topics: dict[str, _Topic] = {}
         self._schemas: dict[str, int] = {}
         self._flush_interval_s = flush_interval_s
@@ -257,7 +262,13 @@ class BagWriter:
         self._last_ns: int | None = None
         self._custom_data: dict[str, str] = {}
         self._closed = False
-        self._write_rosbag2_metadata()
+        try:  # the header reaches the OS now: a full disk or a dead device shows before the run starts
+            self._writer.start(profile="ros2", library="hev-ems bag.py (mcap python)")
+            self._write_rosbag2_metadata()
+        except OSError as exc:
+            self._closed = True
+            raw.close()
+            raise UserError(f"cannot write bag {self.path}: {exc.strerror or exc}") from None
 
     # -- topics and messages ------------------------------------------------------------------
 
@@ -298,10 +309,13 @@ class BagWriter:
             self.add_topic(topic, type_name)
             info = self._topics[topic]
         log_time_ns = int(log_time_ns)
-        self._writer.add_message(
-            channel_id=info.channel_id, log_time=log_time_ns, data=bytes(serialized),
-            publish_time=int(publish_time_ns if publish_time_ns is not None else log_time_ns),
-            sequence=info.message_count)
+        try:
+            self._writer.add_message(
+                channel_id=info.channel_id, log_time=log_time_ns, data=bytes(serialized),
+                publish_time=int(publish_time_ns if publish_time_ns is not None else log_time_ns),
+                sequence=info.message_count)
+        except OSError as exc:
+            raise self._write_error(exc) from None
         info.message_count += 1
         if self._first_ns is None or log_time_ns < self._first_ns:
             self._first_ns = log_time_ns
@@ -315,7 +329,10 @@ class BagWriter:
     def flush(self) -> None:
         """Close the open chunk and hand it to the OS (a later crash keeps it)."""
         self._check_open()
-        self._writer.flush()
+        try:
+            self._writer.flush()
+        except OSError as exc:
+            raise self._write_error(exc) from None
         self._last_flush = time.monotonic()
 
     @property
@@ -380,6 +397,8 @@ class BagWriter:
             self._writer.flush()
             self._write_rosbag2_metadata()
             self._writer.finish()
+        except OSError as exc:
+            raise self._write_error(exc) from None
         finally:
             self._closed = True
             self._file.close()
@@ -391,6 +410,10 @@ class BagWriter:
         self.close()
 
     # -- internals ------------------------------------------------------------------------------
+
+    def _write_error(self, exc: OSError) -> UserError:
+        return UserError(f"cannot write bag {self.path}: {exc.strerror or exc} (the file keeps the "
+                         "chunks written before)")
 
     def _check_open(self) -> None:
         if self._closed:
@@ -549,6 +572,8 @@ class BagReader:
         self._counts: dict[int, int] = {}
         self.metadata: dict[str, list[dict[str, str]]] = {}
         self._attachments: list[_Attachment] = []
+        self.corrupt_attachments: list[str] = []  # names of attachments whose checksum failed
+        self._record_end = 0
         self.start_ns: int | None = None
         self.end_ns: int | None = None
         self.truncated = False
@@ -571,6 +596,7 @@ class BagReader:
                 for record in reader.records:
                     good = fh.tell()
                     last = record
+                    self._record_end = good  # end of this record in the file (chunked ones: of the chunk)
                     yield record
             except RecordLengthLimitExceeded:
                 self._mark_truncated(good, "a record runs past the end of the file")
@@ -595,6 +621,19 @@ class BagReader:
                     raise UserError(f"bag {self.path}: corrupt MCAP data after byte {good}: "
                                     f"{detail}") from None
 
+    def _attachment_crc_ok(self, record: Any, end: int) -> bool:
+        """The attachment's stored CRC (its last 4 bytes; 0 = none) matches its content.
+        mcap's stream reader skips this check, so a flipped byte would reach the run info."""
+        from mcap.data_stream import RecordBuilder
+
+        builder = RecordBuilder()
+        record.write(builder)
+        expected = bytes(builder.end()[-4:])
+        with open(self.path, "rb") as fh:
+            fh.seek(max(end - 4, 0))
+            stored = fh.read(4)
+        return stored in (b"\0\0\0\0", expected)
+
     def _mark_truncated(self, offset: int, note: str) -> None:
         self.truncated = True
         self.truncated_at = offset
@@ -617,8 +656,11 @@ class BagReader:
             elif isinstance(record, Metadata):
                 self.metadata.setdefault(record.name, []).append(dict(record.metadata))
             elif isinstance(record, Attachment):
-                self._attachments.append(_Attachment(record.name, record.media_type,
-                                                     bytes(record.data), record.log_time))
+                if self._attachment_crc_ok(record, self._record_end):
+                    self._attachments.append(_Attachment(record.name, record.media_type,
+                                                         bytes(record.data), record.log_time))
+                else:
+                    self.corrupt_attachments.append(record.name)
             elif isinstance(record, Header):
                 saw_header = True
                 self.profile = record.profile
@@ -712,7 +754,8 @@ class BagReader:
 
     def _decoder(self, factory: Any, channel: Any, schema: Any):
         try:
-            decoder = factory.decoder_for(channel.message_encoding, schema)
+            with contextlib.redirect_stderr(io.StringIO()):  # its parser also prints the error
+                decoder = factory.decoder_for(channel.message_encoding, schema)
         except Exception as exc:
             name = schema.name if schema is not None else "?"
             raise UserError(f"bag {self.path}: cannot parse the schema of {channel.topic} "
@@ -765,6 +808,10 @@ class BagReader:
         if run is None:
             raise UserError(f"bag {self.path} has no hev-ems run information (metadata "
                             f"{RUN_METADATA!r}); was it recorded by `hev-ems run`?")
+        bad = [n for n in self.corrupt_attachments
+               if n.startswith((VEHICLE_ATTACHMENT_PREFIX, CYCLE_ATTACHMENT_PREFIX))]
+        if bad:
+            raise UserError(f"bag {self.path}: the attachment {bad[0]!r} is corrupt (checksum mismatch)")
         atts = self.attachments
         cycle_key = run.get("cycle_attachment", "")
         if cycle_key not in atts:
@@ -799,6 +846,7 @@ class BagReader:
             "end_ns": self.end_ns,
             "truncated": self.truncated,
             "truncated_at": self.truncated_at,
+            "corrupt_attachments": list(self.corrupt_attachments),
             "topics": [
                 {"name": t.name, "type": t.type_name, "message_count": t.message_count}
                 for t in self.topics.values()

@@ -6,7 +6,8 @@ scores the recorded run on the states (``evaluate.score_result``), re-simulates 
 on the plant to check that they agree, runs ``solve_offline`` (pmp, cvx, dp) on the same demand
 and returns the JSON of DESIGN.md: the ``solve`` fields, ``results`` (pmp, cvx, dp), ``ems``
 (the recorded run, same fields) and ``gap_to_dp_pct`` (charge-corrected fuel, EMS vs DP), plus
-fallback and saturation counts, ``truncation`` and ``consistency``.
+fallback and saturation counts (``fallback_steps``; ``fallback_step_ranges``: the steps whose state
+carries FLAG_FALLBACK, as inclusive [first, last] ranges), ``truncation`` and ``consistency``.
 
 A bag cut short (crash, Ctrl-C) is checked over the steps it holds: the demand is truncated to
 the first run of consecutive recorded states, and the offline methods solve that same part.
@@ -244,12 +245,13 @@ def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "d
     data["ems"] = ems
     data["gap_to_dp_pct"] = gap
     data["fallback_steps"] = ems["fallback_steps"]
+    data["fallback_step_ranges"] = step_ranges(np.flatnonzero(rec.states["flags"].astype(int) & FALLBACK))
     data["saturated_steps"] = int(np.count_nonzero(result.flags & _saturation_mask()))
     data["ems_saturated_replies"] = ems["ems_saturated_replies"]
     data["truncation"] = {
         "steps_recorded": rec.steps, "steps_planned": rec.steps_planned, "steps_cycle": rec.cycle.samples - 1,
         "complete": rec.steps >= rec.steps_planned, "file_truncated": rec.truncated_file,
-        "note": rec.truncation_note,
+        "note": rec.truncation_note, "last_step": rec.steps - 1,
     }
     data["consistency"] = consistency(rec, resim)
     data["bag"] = str(rec.path)
@@ -257,9 +259,22 @@ def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "d
     data["run"] = {k: v for k, v in rec.extra.items()}
     if rec.loop_summary:
         data["run"]["loop"] = {k: rec.loop_summary.get("summary", {}).get(k)
-                               for k in ("steps_per_s", "wall_s", "fallbacks", "ignored_replies", "roundtrip")}
+                               for k in ("steps_per_s", "wall_s", "fallbacks", "timeouts", "invalid_replies",
+                                         "ignored_replies", "late_replies", "duplicate_replies",
+                                         "wrong_step_replies", "roundtrip")}
         data["run"]["decision"] = rec.loop_summary.get("decision")
     return data, offline, result
+
+
+def step_ranges(steps: np.ndarray) -> list[list[int]]:
+    """Sorted step indices as inclusive [first, last] ranges of consecutive steps."""
+    out: list[list[int]] = []
+    for k in np.asarray(steps, dtype=int).tolist():
+        if out and k == out[-1][1] + 1:
+            out[-1][1] = k
+        else:
+            out.append([k, k])
+    return out
 
 
 def _saturation_mask() -> int:

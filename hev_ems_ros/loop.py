@@ -11,7 +11,14 @@ early and still closes the bag (the file is complete and readable).
 hev_sim_node``) run as separate processes with the whole environment passed on (the ROS wheels'
 bootstrap needs it, ROS_WHEELS.md); this process records. The sim waits for its subscribers (EMS
 and recorder) to match before the first demand. DDS discovery is widened from OFF to LOCALHOST
-for the run (never beyond this machine unless the user set it).
+for the run (never beyond this machine unless the user set it). An EMS process that dies during
+the run (a crash or a kill; not exit status 2, a configuration error) is started again, up to
+``ems_respawns`` times: meanwhile the sim applies its fallback split (FLAG_FALLBACK, counted) and
+goes back to the EMS once the new one answers; ``LoopResult.ems_restarts`` counts the restarts.
+
+Recording faults: an unwritable bag path is a UserError before anything starts; a write that
+fails during the run (disk full) stops the recording only: the run goes on, the error is logged
+when it happens and returned in ``LoopResult.recording_error`` together with the whole summary.
 """
 from __future__ import annotations
 
@@ -50,6 +57,9 @@ class LoopResult:
     setup_s: float
     loop_s: float
     recorded: dict[str, int] = field(default_factory=dict)
+    ems_restarts: int = 0  # processes mode: EMS processes started again after dying mid-run
+    recording_error: str | None = None  # the bag could not be written to the end (disk full, ...)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def interrupted(self) -> bool:
@@ -88,8 +98,11 @@ def _run_info(bag: BagWriter, cycle, vehicle, params: dict[str, Any], extra: dic
         cycle_csv = Path(cycle.source).read_bytes()
     except OSError as exc:
         raise UserError(f"cannot read the cycle file {cycle.source} for the recording: {exc}") from None
-    bag.write_run_info(vehicle_files(vehicle), cycle_csv, params, cycle_name=cycle.name,
-                       vehicle_name=vehicle.name, extra=extra)
+    try:
+        bag.write_run_info(vehicle_files(vehicle), cycle_csv, params, cycle_name=cycle.name,
+                           vehicle_name=vehicle.name, extra=extra)
+    except OSError as exc:  # e.g. disk full: before the run starts
+        raise UserError(f"cannot write bag {bag.path}: {exc.strerror or exc}") from None
 
 
 def run_closed_loop(cycle="nedc", vehicle=None, bag_path: str | os.PathLike | None = None,
@@ -97,12 +110,14 @@ def run_closed_loop(cycle="nedc", vehicle=None, bag_path: str | os.PathLike | No
                     strategy: str = "adaptive", soe0: float = 0.5, max_steps: int = 0,
                     reply_timeout_s: float = 1.0, mode: str = "lockstep", rate_hz: float = 10.0,
                     executor: str = "auto", core_factory=None, plan=None, record_clock: bool = False,
-                    start_timeout_s: float = 30.0) -> LoopResult:
+                    start_timeout_s: float = 30.0, ems_respawns: int = 3) -> LoopResult:
     """Run one cycle in the closed loop and record it to ``bag_path`` (None: no recording).
 
     ``cycle``/``vehicle``: objects, names or paths. ``ems_params``: OnlineEms parameters (the rest
     keep their defaults); ``strategy``: adaptive | fixed | plan. ``max_steps`` > 0 stops early.
-    ``core_factory``/``plan``: in-process only (a class with OnlineEms's interface; a plan)."""
+    ``core_factory``/``plan``: in-process only (a class with OnlineEms's interface; a plan; a
+    core_factory given to a processes run must be importable as module:Class by the children).
+    ``ems_respawns``: processes mode, how often a dead EMS process is started again."""
     cyc, veh = _resolve(cycle, vehicle)
     validate_ems_params(strategy, ems_params or {}, core_factory)
     ros_env.ensure_local_dds()
@@ -111,13 +126,40 @@ def run_closed_loop(cycle="nedc", vehicle=None, bag_path: str | os.PathLike | No
         if processes:
             if plan is not None:
                 raise UserError("a plan object can only be given to an in-process run")
-            return _run_processes(cyc, veh, bag, dict(ems_params or {}), strategy, soe0, max_steps,
-                                  reply_timeout_s, mode, rate_hz, record_clock, start_timeout_s, core_factory)
-        return _run_in_process(cyc, veh, bag, dict(ems_params or {}), strategy, soe0, max_steps,
-                               reply_timeout_s, mode, rate_hz, executor, core_factory, plan, record_clock)
-    finally:
+            result = _run_processes(cyc, veh, bag, dict(ems_params or {}), strategy, soe0, max_steps,
+                                    reply_timeout_s, mode, rate_hz, record_clock, start_timeout_s, core_factory,
+                                    ems_respawns)
+        else:
+            result = _run_in_process(cyc, veh, bag, dict(ems_params or {}), strategy, soe0, max_steps,
+                                     reply_timeout_s, mode, rate_hz, executor, core_factory, plan, record_clock)
+    except BaseException:
         if bag is not None:
+            try:
+                bag.close()
+            except OSError:
+                pass  # the error that got us here matters more
+        raise
+    if bag is not None:
+        try:
             bag.close()
+        except OSError as exc:  # disk full while closing: the summary is kept, the error reported
+            result.recording_error = result.recording_error or (
+                f"cannot finish the bag {bag.path}: {exc.strerror or exc}; it is readable up to its last "
+                "complete chunk")
+    return result
+
+
+def _finish_recording(bag: BagWriter | None, recorder, result: LoopResult) -> None:
+    """The summary metadata into the bag, unless the recording already failed (then: the error)."""
+    if bag is None:
+        return
+    if recorder is not None and recorder.error is None:
+        try:
+            bag.add_metadata(SUMMARY_METADATA, {"json": json.dumps(result.to_dict(), default=str)})
+        except OSError as exc:
+            recorder.fail(exc)
+    if recorder is not None and recorder.error is not None:
+        result.recording_error = recorder.error
 
 
 def validate_ems_params(strategy: str, ems_params: dict[str, Any], core_factory=None) -> None:
@@ -205,7 +247,7 @@ def _run_in_process(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_
         loop_s = summary.wall_s
         try:
             ems.publish_diagnostics()
-            if recorder is not None:
+            if recorder is not None and recorder.error is None:
                 _drain(executor, recorder, summary.steps, context)
         except KeyboardInterrupt:
             summary.interrupted = True
@@ -214,8 +256,7 @@ def _run_in_process(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_
                             ems_counts=dict(ems.counts), params=ems.params, processes=False,
                             executor=executor_name(executor), setup_s=setup_s, loop_s=loop_s,
                             recorded=dict(recorder.counts) if recorder else {})
-        if bag is not None:
-            bag.add_metadata(SUMMARY_METADATA, {"json": json.dumps(result.to_dict(), default=str)})
+        _finish_recording(bag, recorder, result)
         return result
     finally:
         if executor is not None:
@@ -239,7 +280,7 @@ def _drain(executor, recorder, steps: int, context, timeout_s: float = 2.0) -> N
     """Spin until the recorder has every step's demand, reply and state (or the timeout)."""
     want = {ros_env.TOPIC_DEMAND: steps, ros_env.TOPIC_TORQUE_SPLIT: steps, ros_env.TOPIC_STATE: steps}
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end and context.ok():
+    while time.monotonic() < end and context.ok() and recorder.error is None:
         if all(recorder.counts.get(t, 0) >= n for t, n in want.items()):
             # one more short spin for /diagnostics published at the end
             executor.spin_once(timeout_sec=0.01)
@@ -272,7 +313,7 @@ def subprocess_env() -> dict[str, str]:
 
 
 def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_timeout_s, mode, rate_hz,
-                   record_clock, start_timeout_s, core_factory=None) -> LoopResult:
+                   record_clock, start_timeout_s, core_factory=None, ems_respawns: int = 3) -> LoopResult:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.context import Context
@@ -331,19 +372,32 @@ def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_t
             diag_node.create_subscription(DiagnosticArray, ros_env.TOPIC_DIAGNOSTICS, on_diag,
                                           ros_env.qos_diagnostics())
             executor.add_node(diag_node)
-            procs["ems"] = subprocess.Popen(
-                [sys.executable, "-m", "hev_ems_ros.node", "--ros-args", "--params-file", str(ems_yaml)],
-                env=env, stdout=logs["ems"], stderr=subprocess.STDOUT)
+            def start_ems() -> subprocess.Popen:
+                return subprocess.Popen(
+                    [sys.executable, "-m", "hev_ems_ros.node", "--ros-args", "--params-file", str(ems_yaml)],
+                    env=env, stdout=logs["ems"], stderr=subprocess.STDOUT)
+
+            procs["ems"] = start_ems()
             procs["sim"] = subprocess.Popen(
                 [sys.executable, "-m", "hev_sim_node", "--ros-args", "--params-file", str(sim_yaml)],
                 env=env, stdout=logs["sim"], stderr=subprocess.STDOUT)
             setup_s = time.perf_counter() - t_setup
             t_loop = time.perf_counter()
             interrupted = False
+            restarts = 0
+            warnings: list[str] = []
             try:
                 while procs["sim"].poll() is None:
-                    if procs["ems"].poll() is not None:
-                        break
+                    status = procs["ems"].poll()
+                    if status is not None:
+                        # exit 2: a configuration error, which a restart repeats; else (a crash, a kill) restart
+                        if status in (0, 2) or restarts >= ems_respawns:
+                            break
+                        restarts += 1
+                        warnings.append(f"the EMS process ended with status {status} during the run; started "
+                                        f"it again ({restarts} of at most {ems_respawns}); the sim applied its "
+                                        "fallback split meanwhile")
+                        procs["ems"] = start_ems()
                     executor.spin_once(timeout_sec=0.05)
             except KeyboardInterrupt:
                 interrupted = True
@@ -356,7 +410,7 @@ def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_t
                 raise UserError("the sim process ended without a summary (exit status "
                                 f"{procs['sim'].returncode}):\n{_tail(logs['sim'])}\nEMS:\n{_tail(logs['ems'])}")
             summary["interrupted"] = summary.get("interrupted", False) or interrupted
-            if recorder is not None:
+            if recorder is not None and recorder.error is None:
                 try:
                     _drain(executor, recorder, int(summary["steps"]), context)
                 except KeyboardInterrupt:
@@ -365,13 +419,14 @@ def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_t
                         "p50_us": _num(last_ems_diag.get("decision_p50_us")),
                         "p99_us": _num(last_ems_diag.get("decision_p99_us")), "max_us": None,
                         "note": "from the EMS process's last /diagnostics"}
-            counts = {k: _num(last_ems_diag.get(k)) for k in ("demands", "ok", "saturated", "fallback", "errors")}
+            counts = {k: _num(last_ems_diag.get(k))
+                      for k in ("demands", "ok", "saturated", "fallback", "errors", "invalid_demands")}
             result = LoopResult(bag_path=bag.path if bag else None, summary=summary, decision=decision,
                                 ems_counts=counts, params={"strategy": strategy, **ems_params}, processes=True,
                                 executor="processes", setup_s=setup_s, loop_s=loop_s,
-                                recorded=dict(recorder.counts) if recorder else {})
-            if bag is not None:
-                bag.add_metadata(SUMMARY_METADATA, {"json": json.dumps(result.to_dict(), default=str)})
+                                recorded=dict(recorder.counts) if recorder else {}, ems_restarts=restarts,
+                                warnings=warnings)
+            _finish_recording(bag, recorder, result)
             return result
         finally:
             for name in ("sim", "ems"):

@@ -5,6 +5,10 @@ per demand, echoing its ``step``, and ``/diagnostics``. The decision itself is t
 ``strategies.adaptive.OnlineEms``. Torques are never NaN: a core that raises or returns a
 non-finite torque is replaced by its ``fallback_split`` (status FALLBACK, counted, diagnostics
 WARN); ``equivalence_factor`` is NaN only when the split has none (the message's convention).
+A demand that is not plausible (a non-finite field, dt_s <= 0, soe outside [0, 1], a negative
+speed, a shaft speed beyond twice the fastest component's limit, a vehicle speed beyond
+500 km/h) never reaches the core: it gets the fallback split too (``invalid_demands``, logged
+for the first 3 and then at the 10th, 100th, ...), and the core's memory is left as it was.
 
 Parameters (declared with descriptors; ``config/ems.yaml``): ``vehicle`` (read-only: built-in name
 or YAML path), ``strategy`` (adaptive | fixed | plan), ``diagnostics_period_steps`` and every entry
@@ -39,6 +43,8 @@ from .ros_util import (
 
 NODE_NAME = "hev_ems"
 STATUS_CODES = {"OK": 0, "SATURATED": 1, "FALLBACK": 2}
+MAX_VEHICLE_SPEED_MPS = 500.0 / 3.6  # cycles.MAX_SPEED_KMH
+SHAFT_SPEED_MARGIN = 2.0  # plausible shaft speeds: up to this times the fastest component's limit
 
 # Parameters of the node itself (the core's come from OnlineEms.PARAMETERS).
 NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
@@ -92,7 +98,11 @@ class EmsNode(Node):
         self._last_soe = 0.5
         self._last_level = "OK"
         self.decision_times_s: list[float] = []
-        self.counts = {"demands": 0, "ok": 0, "saturated": 0, "fallback": 0, "errors": 0, "resets": 0}
+        self.counts = {"demands": 0, "ok": 0, "saturated": 0, "fallback": 0, "errors": 0, "resets": 0,
+                       "invalid_demands": 0}
+        m = vehicle.machine
+        self._max_shaft_speed = SHAFT_SPEED_MARGIN * max(float(vehicle.engine.max_speed_radps),
+                                                         float(m.max_speed_radps) / float(m.speed_ratio_to_engine))
         self.get_logger().info(f"EMS ready: strategy {self._node_values['strategy']}, vehicle {vehicle.name}")
 
     @staticmethod
@@ -149,8 +159,41 @@ class EmsNode(Node):
 
     # -- the decision ---------------------------------------------------------------------------
 
+    def demand_problem(self, msg) -> str | None:
+        """Why a PowertrainDemand is not plausible (None when it is)."""
+        fields = ("dt_s", "shaft_speed_radps", "shaft_torque_nm", "soe", "vehicle_speed_mps", "vehicle_accel_mps2")
+        for name in fields:
+            value = float(getattr(msg, name))
+            if not math.isfinite(value):
+                return f"{name} is {value}"
+        if not msg.dt_s > 0.0:
+            return f"dt_s {msg.dt_s:g} is not positive"
+        if not 0.0 <= msg.soe <= 1.0:
+            return f"soe {msg.soe:g} is outside [0, 1]"
+        if not 0.0 <= msg.shaft_speed_radps <= self._max_shaft_speed:
+            return f"shaft_speed_radps {msg.shaft_speed_radps:g} is outside [0, {self._max_shaft_speed:.6g}]"
+        if not 0.0 <= msg.vehicle_speed_mps <= MAX_VEHICLE_SPEED_MPS:
+            return f"vehicle_speed_mps {msg.vehicle_speed_mps:g} is outside [0, {MAX_VEHICLE_SPEED_MPS:.6g}]"
+        return None
+
+    def _fallback(self, msg):
+        d = self.core.fallback_split(float(msg.shaft_speed_radps), float(msg.shaft_torque_nm), int(msg.gear),
+                                     float(msg.soe))
+        torques = tuple(0.0 if not math.isfinite(t) else float(t)
+                        for t in (d.engine_torque_nm, d.motor_torque_nm, d.brake_torque_nm))
+        return d, torques
+
     def _on_demand(self, msg) -> None:
         k = int(msg.step)
+        problem = self.demand_problem(msg)
+        if problem is not None:
+            self.counts["invalid_demands"] += 1
+            n = self.counts["invalid_demands"]
+            if n <= 3 or str(n).rstrip("0") == "1":
+                self.get_logger().warning(f"step {k}: implausible demand ({problem}); sending the fallback split "
+                                          f"(invalid_demands: {n})")
+            self._publish(msg, k, *self._fallback(msg), "FALLBACK")
+            return
         if self._last_step is None or k == 0 or k <= self._last_step:
             self.core.reset(float(msg.soe))
             self.counts["resets"] += 1
@@ -169,12 +212,12 @@ class EmsNode(Node):
             self.counts["errors"] += 1
             if self.counts["errors"] <= 3:
                 self.get_logger().error(f"step {k}: strategy failed ({exc}); sending the fallback split")
-            d = self.core.fallback_split(float(msg.shaft_speed_radps), float(msg.shaft_torque_nm), int(msg.gear),
-                                         float(msg.soe))
+            d, torques = self._fallback(msg)
             status = "FALLBACK"
-            torques = tuple(0.0 if not math.isfinite(t) else float(t)
-                            for t in (d.engine_torque_nm, d.motor_torque_nm, d.brake_torque_nm))
         self.decision_times_s.append(time.perf_counter() - t0)
+        self._publish(msg, k, d, torques, status)
+
+    def _publish(self, msg, k: int, d, torques: tuple[float, float, float], status: str) -> None:
         out = self._split_cls()
         out.header.stamp = msg.header.stamp
         out.step = k

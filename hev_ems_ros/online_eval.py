@@ -99,6 +99,38 @@ def _dp_key(vehicle: Vehicle, cycle: str) -> str:
     return f"{vehicle.name}|{cycle}"
 
 
+def offline_reference(off) -> dict[str, Any]:
+    """What ``online_row`` needs of an ``offline.OfflineRun`` with methods pmp and dp (engine on/off)."""
+    dp, pmp = off.runs["dp"].score, off.runs["pmp"].score
+    return {"s_ref": off.s_ref, "dp_fuel_corrected_g": dp.fuel_corrected_g, "dp_soe_final": dp.soe_final,
+            "dp_soe_min": dp.soe_min, "dp_soe_max": dp.soe_max, "pmp_fuel_corrected_g": pmp.fuel_corrected_g,
+            "pmp_gap_pct": off.gap_to_dp_pct("pmp")}
+
+
+def online_row(vehicle: Vehicle, cycle: str, demand, ems: OnlineEms, ref: dict[str, Any], soe0: float = 0.5) -> dict:
+    """Run the online EMS over ``demand`` on the plant and compare with the offline reference ``ref``."""
+    score, _, log = simulate_online(vehicle, demand, ems, soe0, s_ref=ref["s_ref"])
+    dp_g = ref["dp_fuel_corrected_g"]
+    lo, hi = vehicle.battery.soe_limits
+    row = {
+        "vehicle": vehicle.name, "cycle": cycle, "seen_in_tuning": cycle in TUNING_CYCLES,
+        "gap_pct": 100.0 * (score.fuel_corrected_g - dp_g) / dp_g, "pmp_offline_gap_pct": ref["pmp_gap_pct"],
+        "fuel_corrected_g": score.fuel_corrected_g, "dp_fuel_corrected_g": dp_g,
+        "fuel_l_per_100km": score.fuel_l_per_100km,
+        "fuel_corrected_l_per_100km": score.fuel_corrected_l_per_100km,
+        "soe_final": score.soe_final, "soe_min": score.soe_min, "soe_max": score.soe_max,
+        "dp_soe_min": ref["dp_soe_min"], "dp_soe_max": ref["dp_soe_max"], "s_ref": ref["s_ref"],
+        "s_min": float(np.nanmin(log.equivalence_factor)), "s_max": float(np.nanmax(log.equivalence_factor)),
+        "s0": ems.s0, "unmet_steps": score.unmet_steps, "saturated_steps": log.count("SATURATED"),
+        "fallback_steps": log.count("FALLBACK"),
+        "decide_p50_us": float(np.percentile(log.decide_s, 50) * 1e6),
+        "decide_p99_us": float(np.percentile(log.decide_s, 99) * 1e6),
+    }
+    row["meets_targets"] = bool(row["gap_pct"] <= 3.0 and abs(score.soe_final - soe0) <= 0.02
+                                and score.soe_min > lo and score.soe_max < hi)
+    return row
+
+
 def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5, dp_cache: Path | None = None,
                  progress: bool = False) -> list[dict[str, Any]]:
     """One row per (vehicle, cycle): online adaptive EMS vs DP and offline PMP (engine on/off).
@@ -123,32 +155,10 @@ def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5
             key = _dp_key(vehicle, cycle)
             if key not in cache:
                 off = solve_offline(vehicle, demand, methods=("pmp", "dp"), engine_onoff=True, soe0=soe0, model=model)
-                dp, pmp = off.runs["dp"].score, off.runs["pmp"].score
-                cache[key] = {"s_ref": off.s_ref, "dp_fuel_corrected_g": dp.fuel_corrected_g,
-                              "dp_soe_final": dp.soe_final, "dp_soe_min": dp.soe_min, "dp_soe_max": dp.soe_max,
-                              "pmp_fuel_corrected_g": pmp.fuel_corrected_g, "pmp_gap_pct": off.gap_to_dp_pct("pmp")}
+                cache[key] = offline_reference(off)
                 if dp_cache is not None:
                     Path(dp_cache).write_text(json.dumps(cache, indent=1))
-            ref = cache[key]
-            score, _, log = simulate_online(vehicle, demand, ems, soe0, s_ref=ref["s_ref"])
-            dp_g = ref["dp_fuel_corrected_g"]
-            lo, hi = vehicle.battery.soe_limits
-            row = {
-                "vehicle": vehicle.name, "cycle": cycle, "seen_in_tuning": cycle in TUNING_CYCLES,
-                "gap_pct": 100.0 * (score.fuel_corrected_g - dp_g) / dp_g, "pmp_offline_gap_pct": ref["pmp_gap_pct"],
-                "fuel_corrected_g": score.fuel_corrected_g, "dp_fuel_corrected_g": dp_g,
-                "fuel_l_per_100km": score.fuel_l_per_100km,
-                "fuel_corrected_l_per_100km": score.fuel_corrected_l_per_100km,
-                "soe_final": score.soe_final, "soe_min": score.soe_min, "soe_max": score.soe_max,
-                "dp_soe_min": ref["dp_soe_min"], "dp_soe_max": ref["dp_soe_max"], "s_ref": ref["s_ref"],
-                "s_min": float(np.nanmin(log.equivalence_factor)), "s_max": float(np.nanmax(log.equivalence_factor)),
-                "s0": ems.s0, "unmet_steps": score.unmet_steps, "saturated_steps": log.count("SATURATED"),
-                "fallback_steps": log.count("FALLBACK"),
-                "decide_p50_us": float(np.percentile(log.decide_s, 50) * 1e6),
-                "decide_p99_us": float(np.percentile(log.decide_s, 99) * 1e6),
-            }
-            row["meets_targets"] = bool(row["gap_pct"] <= 3.0 and abs(score.soe_final - soe0) <= 0.02
-                                        and score.soe_min > lo and score.soe_max < hi)
+            row = online_row(vehicle, cycle, demand, ems, cache[key], soe0)
             rows.append(row)
             if progress:
                 print(format_row(row), file=sys.stderr, flush=True)

@@ -25,6 +25,11 @@ Rules, in the order they are applied (PLANT.md has the reasons):
    clipped and flagged). r > tol: unmet demand (flagged, ``demand_met`` false). r < -tol: the
    excess goes to the friction brake (flagged ``BRAKE_ADDED``; normal when regeneration is limited).
    tol = 1e-6 max(1, |T_dem|). A positive brake command is clipped to 0 (and shows in r).
+
+Commands must be finite numbers: a NaN or infinite torque command (or SoE) is rejected with a
+``UserError`` naming the step and the field, never applied (NaN would reach SoE; inf would be
+saturated without a flag). The closed-loop simulator replaces a non-finite EMS reply by its
+fallback split before it reaches the plant.
 """
 from __future__ import annotations
 
@@ -57,6 +62,20 @@ SATURATION_FLAGS = ENGINE_TORQUE | MOTOR_TORQUE | BATTERY_LIMIT | SOE_LIMIT | UN
 
 def flag_names(flags: int) -> list[str]:
     return [name for bit, name in FLAG_NAMES.items() if flags & bit]
+
+
+COMMAND_FIELDS = ("engine_torque_nm", "motor_torque_nm", "brake_torque_nm")
+
+
+def _reject_non_finite(values: tuple, first_step: int | None) -> None:
+    """UserError naming the first step (when known) and field whose command is NaN or infinite."""
+    for name, v in zip(COMMAND_FIELDS, values):
+        flat = np.ravel(np.asarray(v, dtype=float))
+        bad = ~np.isfinite(flat)
+        if np.any(bad):
+            k = int(np.argmax(bad))
+            where = f"step {first_step + k}: " if first_step is not None else ""
+            raise UserError(f"plant: {where}{name} command is {float(flat[k])}; commands must be finite numbers")
 
 
 def torque_tolerance_nm(torque_nm: np.ndarray | float) -> np.ndarray:
@@ -301,6 +320,7 @@ class Plant:
         lo, hi = bat.soe_limits
         if not (lo - 1e-9 <= soe0 <= hi + 1e-9):
             raise UserError(f"initial SoE {soe0} outside the battery's soe_limits [{lo}, {hi}]")
+        _reject_non_finite((controls.engine_torque_nm, controls.motor_torque_nm, controls.brake_torque_nm), start)
         on = controls.engine_on.astype(bool)
         ti, drives, w_eng, fuel, flags = self._engine(w_dem, t_dem, gear, on, controls.engine_torque_nm)
         w_e, te_min, te_max = self._machine_limits(w_dem)
@@ -347,6 +367,9 @@ class Plant:
         The same rules as ``simulate``, written for one step without numpy for the closed loop; a
         test pins the two together on random commands.
         """
+        if not (math.isfinite(engine_torque_nm) and math.isfinite(motor_torque_nm)
+                and math.isfinite(brake_torque_nm)):
+            _reject_non_finite((engine_torque_nm, motor_torque_nm, brake_torque_nm), k)
         return self.step_values(float(demand.shaft_speed_radps[k]), float(demand.shaft_torque_nm[k]),
                                 int(demand.gear[k]), float(demand.dt_s[k]), soe, engine_on, engine_torque_nm,
                                 motor_torque_nm, brake_torque_nm)
@@ -361,6 +384,8 @@ class Plant:
             raise UserError(f"SoE {soe} outside the battery's soe_limits [{lo}, {hi}]")
         on = bool(engine_on)
         ti_cmd, te_cmd, tb_cmd = float(engine_torque_nm), float(motor_torque_nm), float(brake_torque_nm)
+        if not (math.isfinite(ti_cmd) and math.isfinite(te_cmd) and math.isfinite(tb_cmd)):
+            _reject_non_finite((ti_cmd, te_cmd, tb_cmd), None)
         # rule 1: engine
         w_idle, w_max = eng.idle_speed_radps, eng.max_speed_radps
         coupled = on and w_idle <= w_dem <= w_max

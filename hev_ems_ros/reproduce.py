@@ -77,7 +77,7 @@ def _fig5(run: OfflineRun, path: Path, title: str) -> None:
 
     from .strategies.pmp import final_soe_vs_s
 
-    s_values = np.linspace(0.6 * run.s_ref, 1.4 * run.s_ref, 400)
+    s_values = np.linspace(0.85 * run.s_ref, 1.15 * run.s_ref, 400)
     fig, ax = plt.subplots(figsize=(7, 4))
     for onoff, label in ((True, "engine on/off"), (False, "engine always on")):
         soe = final_soe_vs_s(run.model, run.demand, s_values, run.soe0, onoff, run.vehicle)
@@ -92,6 +92,38 @@ def _fig5(run: OfflineRun, path: Path, title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _online_rows(vehicle, runs: dict[tuple[str, bool], OfflineRun], cycles) -> list[dict]:
+    from .online_eval import offline_reference, online_row
+    from .strategies.adaptive import OnlineEms
+
+    ems = OnlineEms(vehicle, "adaptive", {}, model=runs[(cycles[0], True)].model)
+    return [online_row(vehicle, c, runs[(c, True)].demand, ems, offline_reference(runs[(c, True)]),
+                       runs[(c, True)].soe0) for c in cycles]
+
+
+def _online_section(online_rows: dict[str, list[dict]]) -> list[str]:
+    md = ["## Online EMS (adaptive equivalence factor) vs DP, every cycle and vehicle", "",
+          "The online strategy of `hev_ems_ros/strategies/adaptive.py` (docs/ONLINE_EMS.md), default parameters, "
+          "engine on/off, SoE 0.5 at the start, run one step at a time on the plant exactly as the simulator "
+          "node applies it (`online_eval.simulate_online`: Plant.step + OnlineEms.decide; `hev-ems run` gives "
+          "the same figures through ROS 2). Defaults were tuned on NEDC and WLTC only; the other cycles are "
+          "unseen. Targets: corrected fuel within 3 % of DP, final SoE within 0.02 of the start, SoE window "
+          "never left.", "",
+          "| vehicle | cycle | tuned on | gap to DP % | offline PMP gap % | final SoE | SoE min | SoE max | "
+          "decision p99 us | targets |", "|---|---|---|---|---|---|---|---|---|---|"]
+    met = total = 0
+    for rows in online_rows.values():
+        for r in rows:
+            total += 1
+            met += r["meets_targets"]
+            md.append(f"| {r['vehicle']} | {r['cycle']} | {'yes' if r['seen_in_tuning'] else 'unseen'} | "
+                      f"{r['gap_pct']:+.2f} | {r['pmp_offline_gap_pct']:+.2f} | {r['soe_final']:.4f} | "
+                      f"{r['soe_min']:.4f} | {r['soe_max']:.4f} | {r['decide_p99_us']:.0f} | "
+                      f"{'met' if r['meets_targets'] else 'MISSED'} |")
+    md += ["", f"Targets met on {met} of {total} runs.", ""]
+    return md
 
 
 def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print) -> Path:
@@ -113,6 +145,7 @@ def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print) -> Path:
         "",
     ]
     summary: dict = {"vehicles": {}}
+    online_rows: dict[str, list[dict]] = {}
     all_cycles = bundled_cycle_names()
     for spec in vehicles:
         try:
@@ -163,8 +196,14 @@ def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print) -> Path:
         f5 = fig_dir / f"final_soe_vs_s_nedc_{slug}.png"
         _fig5(runs[("nedc", True)], f5, f"{name}: final SoE vs constant s on NEDC (Fig. 5)")
         md += [f"![SoE trajectories]({f67.relative_to(out_dir)})", "", f"![final SoE vs s]({f5.relative_to(out_dir)})", ""]
+        # the online EMS on every cycle (the closed loop's code path: Plant.step + OnlineEms.decide)
+        progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: online EMS on every cycle")
+        online = _online_rows(vehicle, runs, all_cycles)
+        online_rows[name] = online
         summary["vehicles"][name] = {f"{c}/{'onoff' if o else 'always_on'}": r.to_dict() for (c, o), r in runs.items()}
+        summary["vehicles"][name]["online"] = online
         summary["vehicles"][name]["grid_study"] = study
+    md += _online_section(online_rows)
     md += [f"Total time: {time.perf_counter() - t_start:.1f} s.", ""]
     (out_dir / "results.json").write_text(json.dumps(summary, indent=1, default=float))
     path = out_dir / "RESULTS.md"

@@ -1,12 +1,23 @@
 """SimNode: plays a drive cycle on the plant, asks the EMS for each step's split, applies it.
 
-Lockstep (default): publish ``/clock`` and demand k, wait for the TorqueSplit with ``step == k``
-(replies to other steps are ignored and counted), apply it to the plant (``Plant.step``), publish
-state k, advance. No reply within ``reply_timeout_s``: with ``fallback_policy`` ``rule`` the
-sim applies the charge-sustaining ``fallback_split`` (counted, FLAG_FALLBACK in the state,
-/diagnostics WARN); with ``abort`` the run ends there. Real time (``mode: realtime``): a steady
+Lockstep (default): publish ``/clock`` and demand k, wait for the TorqueSplit with ``step == k``,
+apply it to the plant (``Plant.step``), publish state k, advance. No reply within
+``reply_timeout_s``: with ``fallback_policy`` ``rule`` the sim applies the charge-sustaining
+``fallback_split`` (counted, FLAG_FALLBACK in the state, /diagnostics WARN) and asks the EMS again
+at the next step; with ``abort`` the run ends there. Real time (``mode: realtime``): a steady
 timer at ``rate_hz``; each tick applies the reply to the previous demand if it came (else the
 fallback, counted) and publishes the next demand.
+
+Faults (each counted in the summary and /diagnostics, logged for the first 3 and then at the 10th,
+100th, ... occurrence):
+- replies not for the awaited step are ignored: ``late_replies`` (for a step that already timed
+  out), ``duplicate_replies`` (a second reply for a step), ``wrong_step_replies`` (a step never
+  asked or not yet asked); ``ignored_replies`` is their sum.
+- ``invalid_replies``: a reply with a non-finite torque, or one that leaves the demand unmet where
+  the fallback split meets it (unbalanced, beyond the limits): the fallback split is applied
+  instead (FLAG_FALLBACK, counted in ``fallbacks``; whatever the ``fallback_policy``). Finite
+  replies beyond the limits that still meet the demand are applied; the plant saturates and flags.
+- ``timeouts``: steps without a reply in time; ``fallbacks`` = timeouts + invalid replies.
 
 Header stamps and /clock carry the simulation time (the cycle's time at the start of the step).
 The sim is the clock source: it does not take its own timing from /clock; ``use_sim_time`` on
@@ -29,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -40,6 +52,8 @@ from hev_ems_ros.ros_util import declare_all, diagnostic_array, percentiles_us, 
 NODE_NAME = "hev_sim"
 MODES = ("lockstep", "realtime")
 FALLBACK_POLICIES = ("rule", "abort")
+NOTE_FIRST = 3  # fault notes: log the first few of each kind, then at 10, 100, 1000, ...
+REPLY_APPLIED, REPLY_FALLBACK = 1, 2  # per-step record of what was applied
 
 SIM_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
     "cycle": ("nedc", "drive cycle: bundled name or CSV file (time_s,speed_kmh[,gear])", None),
@@ -83,8 +97,13 @@ class SimSummary:
     fuel_l_per_100km: float
     soe_initial: float
     soe_final: float
-    fallbacks: int  # steps with no reply in time: the fallback split was applied
-    ignored_replies: int  # replies for other steps than the one awaited
+    fallbacks: int  # steps where the fallback split was applied (timeouts + invalid replies)
+    ignored_replies: int  # replies not for the awaited step (late + duplicate + wrong step)
+    timeouts: int  # steps with no reply within reply_timeout_s
+    invalid_replies: int  # replies replaced by the fallback split (non-finite, or demand unmet)
+    late_replies: int  # replies for a step that had already timed out
+    duplicate_replies: int  # further replies for a step already answered
+    wrong_step_replies: int  # replies for a step not asked (yet)
     ems_saturated: int  # replies with status SATURATED
     ems_fallback_replies: int  # replies with status FALLBACK (the EMS's own fallback)
     saturated_steps: int  # steps with a plant saturation flag (limits hit, demand unmet)
@@ -99,7 +118,8 @@ class SimSummary:
     def describe(self) -> str:
         return (f"{self.cycle}: {self.steps}/{self.steps_total} steps, fuel {self.fuel_g:.2f} g "
                 f"({self.fuel_l_per_100km:.3f} L/100 km), SoE {self.soe_initial:.4f} -> {self.soe_final:.4f}, "
-                f"fallbacks {self.fallbacks}, saturated steps {self.saturated_steps}, "
+                f"fallbacks {self.fallbacks} (timeouts {self.timeouts}, invalid replies {self.invalid_replies}), "
+                f"ignored replies {self.ignored_replies}, saturated steps {self.saturated_steps}, "
                 f"{self.steps_per_s:.0f} steps/s" + (" (interrupted)" if self.interrupted else "")
                 + (" (aborted)" if self.aborted else ""))
 
@@ -119,7 +139,11 @@ class SimNode(Node):
                  parameter_overrides: list[Parameter] | None = None, cli_args: list[str] | None = None,
                  node_name: str = NODE_NAME) -> None:
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, cli_args=cli_args)
-        self.p = declare_all(self, SIM_PARAMETERS)
+        try:
+            self.p = declare_all(self, SIM_PARAMETERS)
+        except ParameterException as exc:  # out of range or wrong type: rclpy names the parameter
+            self.destroy_node()
+            raise UserError(f"sim parameter rejected: {exc}") from None
         self._check_params()
         from hev_ems_ros.cycles import compute_demand, load_cycle
         from hev_ems_ros.vehicle import load_vehicle
@@ -175,8 +199,10 @@ class SimNode(Node):
         self._latest = None
         self._sent_at = 0.0
         self.roundtrip_s: list[float] = []
-        self.counts = {"fallbacks": 0, "ignored_replies": 0, "ems_saturated": 0, "ems_fallback_replies": 0,
-                       "saturated_steps": 0, "unmet_steps": 0}
+        self.counts = {"fallbacks": 0, "ignored_replies": 0, "timeouts": 0, "invalid_replies": 0,
+                       "late_replies": 0, "duplicate_replies": 0, "wrong_step_replies": 0,
+                       "ems_saturated": 0, "ems_fallback_replies": 0, "saturated_steps": 0, "unmet_steps": 0}
+        self._applied = bytearray(self.n_steps)  # per step: REPLY_APPLIED / REPLY_FALLBACK once done
         self.aborted = False
         self.interrupted = False
         self._wall0 = None
@@ -185,13 +211,34 @@ class SimNode(Node):
 
     # -- messages -------------------------------------------------------------------------------
 
+    def _note(self, kind: str, message: str) -> None:
+        """Count one fault of ``kind``; log the first NOTE_FIRST, then the 10th, 100th, ..."""
+        self.counts[kind] += 1
+        n = self.counts[kind]
+        if n <= NOTE_FIRST or (n >= 10 and str(n).rstrip("0") == "1"):
+            if n == NOTE_FIRST:
+                message += f" ({kind}: {n}; further ones are counted, logged at 10, 100, ...)"
+            elif n > NOTE_FIRST:
+                message += f" ({kind}: {n} so far)"
+            self.get_logger().warning(message)
+
     def _on_reply(self, msg) -> None:
-        if self._waiting is not None and msg.step == self._waiting and self._reply is None:
+        step = int(msg.step)
+        self._latest = msg
+        if self._waiting is not None and step == self._waiting and self._reply is None:
             self._reply = msg
             self.roundtrip_s.append(time.perf_counter() - self._sent_at)
+            return
+        self.counts["ignored_replies"] += 1
+        done = self._applied[step] if step < len(self._applied) else 0
+        if step == self._waiting or done == REPLY_APPLIED:
+            self._note("duplicate_replies", f"ignored a duplicate EMS reply for step {step}")
+        elif done == REPLY_FALLBACK:
+            self._note("late_replies", f"ignored a late EMS reply for step {step} (it had timed out; "
+                       f"now at step {self.k})")
         else:
-            self.counts["ignored_replies"] += 1
-        self._latest = msg
+            self._note("wrong_step_replies", f"ignored an EMS reply for step {step} (awaiting "
+                       f"{'none' if self._waiting is None else self._waiting})")
 
     def publish_demand(self, k: int) -> None:
         """/clock and demand k (SoE measured at the start of the step)."""
@@ -214,31 +261,48 @@ class SimNode(Node):
         self._sent_at = time.perf_counter()
         self._pub_demand.publish(m)
 
+    def _fallback_outcome(self, k: int):
+        d = self._fallback(self._w[k], self._tq[k], self._gear[k], self.soe)
+        return self.plant.step_values(self._w[k], self._tq[k], self._gear[k], self._dt[k], self.soe,
+                                      bool(d.engine_on), float(d.engine_torque_nm), float(d.motor_torque_nm),
+                                      float(d.brake_torque_nm))
+
     def apply(self, k: int, reply) -> bool:
-        """Apply the reply to step k (None: the fallback), publish state k, advance. False when the
-        run must stop (abort policy)."""
-        flags_extra = 0
+        """Apply the reply to step k (None: no reply in time), publish state k, advance. False when
+        the run must stop (abort policy). An invalid reply is replaced by the fallback split."""
+        out = None
         if reply is None:
             if self.p["fallback_policy"] == "abort":
                 self.aborted = True
                 self.get_logger().error(f"step {k}: no EMS reply within {self.p['reply_timeout_s']} s; aborting")
                 return False
-            self.counts["fallbacks"] += 1
-            d = self._fallback(self._w[k], self._tq[k], self._gear[k], self.soe)
-            on, ti, te, tb = bool(d.engine_on), float(d.engine_torque_nm), float(d.motor_torque_nm), \
-                float(d.brake_torque_nm)
-            flags_extra = FALLBACK
-            if self.counts["fallbacks"] <= 3:
-                self.get_logger().warning(f"step {k}: no EMS reply in time, fallback split applied")
+            self._note("timeouts", f"step {k}: no EMS reply within {self.p['reply_timeout_s']} s, "
+                       "fallback split applied")
         else:
             on, ti, te, tb = bool(reply.engine_on), reply.engine_torque_nm, reply.motor_torque_nm, reply.brake_torque_nm
-            if not (math.isfinite(ti) and math.isfinite(te) and math.isfinite(tb)):
-                return self.apply(k, None)
             if reply.status == 1:
                 self.counts["ems_saturated"] += 1
             elif reply.status == 2:
                 self.counts["ems_fallback_replies"] += 1
-        out = self.plant.step_values(self._w[k], self._tq[k], self._gear[k], self._dt[k], self.soe, on, ti, te, tb)
+            if not (math.isfinite(ti) and math.isfinite(te) and math.isfinite(tb)):
+                self._note("invalid_replies", f"step {k}: EMS reply with a non-finite torque (engine {ti}, motor "
+                           f"{te}, brake {tb}); fallback split applied")
+            else:
+                out = self.plant.step_values(self._w[k], self._tq[k], self._gear[k], self._dt[k], self.soe,
+                                             on, ti, te, tb)
+                if not out.demand_met:  # unbalanced or beyond the limits: can the fallback do better?
+                    alt = self._fallback_outcome(k)
+                    if alt.demand_met:
+                        self._note("invalid_replies", f"step {k}: EMS reply leaves {out.unmet_torque_nm:.3g} N m of "
+                                   f"the demand unmet (engine {ti:.6g}, motor {te:.6g}, brake {tb:.6g} N m for "
+                                   f"{self._tq[k]:.6g} N m); fallback split applied")
+                        out = None
+        flags_extra = 0
+        if out is None:
+            self.counts["fallbacks"] += 1
+            out = self._fallback_outcome(k)
+            flags_extra = FALLBACK
+        self._applied[k] = REPLY_FALLBACK if flags_extra else REPLY_APPLIED
         flags = int(out.flags) | flags_extra
         if flags & SATURATION_FLAGS:
             self.counts["saturated_steps"] += 1
@@ -270,8 +334,15 @@ class SimNode(Node):
         return True
 
     def publish_diagnostics(self, level: str | None = None) -> None:
-        level = level or ("WARN" if self.counts["fallbacks"] else "OK")
-        msg = "fallback split applied (no EMS reply in time)" if self.counts["fallbacks"] else "running"
+        c = self.counts
+        level = level or ("WARN" if c["fallbacks"] or c["ignored_replies"] else "OK")
+        if c["fallbacks"]:
+            msg = (f"fallback split applied on {c['fallbacks']} steps ({c['timeouts']} without a reply in time, "
+                   f"{c['invalid_replies']} invalid replies)")
+        elif c["ignored_replies"]:
+            msg = f"{c['ignored_replies']} EMS replies ignored (late, duplicate or for another step)"
+        else:
+            msg = "running"
         values = {"step": self.k, "steps_total": self.n_steps, "soe": self.soe, "fuel_total_g": self.fuel_total_g,
                   **self.counts}
         t = self._t[min(self.k, len(self._t) - 1)]
@@ -439,12 +510,19 @@ def main(argv: list[str] | None = None) -> int:
             executor.add_node(recorder)
         summary = node.run(executor)
         node.wait_delivered()
+        code = 0 if summary.complete else 1
         if recorder is not None:
             end = time.monotonic() + 0.5
-            while time.monotonic() < end and node.context.ok():
+            while time.monotonic() < end and node.context.ok() and recorder.error is None:
                 executor.spin_once(timeout_sec=0.02)
-            bag.add_metadata("hev_ems.summary", {"json": json.dumps(summary.to_dict())})
-        code = 0 if summary.complete else 1
+            if recorder.error is None:
+                try:
+                    bag.add_metadata("hev_ems.summary", {"json": json.dumps(summary.to_dict())})
+                except OSError as exc:
+                    recorder.fail(exc)
+            if recorder.error is not None:
+                print(f"hev-sim-node: error: {recorder.error}", file=sys.stderr)
+                code = 1
     except UserError as exc:
         print(f"hev-sim-node: error: {exc}", file=sys.stderr)
         code = 2
@@ -452,7 +530,11 @@ def main(argv: list[str] | None = None) -> int:
         code = 130
     finally:
         if bag is not None:
-            bag.close()
+            try:
+                bag.close()
+            except OSError as exc:  # e.g. disk full: the summary above is already out
+                print(f"hev-sim-node: error: cannot finish the bag {bag.path}: {exc.strerror or exc}", file=sys.stderr)
+                code = 1
         for n in (recorder, node):
             if n is not None:
                 n.destroy_node()

@@ -4,6 +4,10 @@ Subscriptions keep every sample (KEEP_ALL, same reliability and durability as th
 Like ``ros2 bag record``: log time = receive time on the node's clock (wall time unless the
 node runs with ``use_sim_time``); headers carry the simulation time. Topics are ours
 (``ros_env.TOPICS``); QoS as ``ros_env`` declares them.
+
+A write that fails (disk full, I/O error) does not stop the run: the error is logged at once,
+kept in ``error`` (a sentence naming the bag, the reason and how much was recorded), and later
+messages are only counted in ``dropped``. The bag stays readable up to its last complete chunk.
 """
 from __future__ import annotations
 
@@ -37,6 +41,8 @@ class Recorder(Node):
         self.bag = bag
         self.topics = tuple(topics)
         self.counts = dict.fromkeys(self.topics, 0)
+        self.error: str | None = None
+        self.dropped = 0
         clock = self.get_clock()
         self._subs = []
         for topic in self.topics:
@@ -45,10 +51,29 @@ class Recorder(Node):
             cls = ros_env.message_class(type_name)
 
             def callback(data: bytes, topic=topic, type_name=type_name) -> None:
-                bag.write(topic, type_name, data, clock.now().nanoseconds)
+                if self.error is not None:
+                    self.dropped += 1
+                    return
+                try:
+                    bag.write(topic, type_name, data, clock.now().nanoseconds)
+                except OSError as exc:
+                    self.dropped += 1
+                    self.fail(exc)
+                    return
                 self.counts[topic] += 1
 
             self._subs.append(self.create_subscription(cls, topic, callback, _recording_qos(topic), raw=True))
+
+    def fail(self, exc: OSError) -> None:
+        """Stop recording after a write error (logged once, kept in ``error``)."""
+        if self.error is not None:
+            return
+        states = self.counts.get(ros_env.TOPIC_STATE)
+        where = f" after {states} states" if states is not None else ""
+        self.error = (f"recording to {self.bag.path} failed{where} "
+                      f"({sum(self.counts.values())} messages): {exc.strerror or exc}; the run went on "
+                      "unrecorded, the bag is readable up to its last complete chunk")
+        self.get_logger().error(self.error.replace("went on", "goes on"))
 
     def matched(self, topic: str) -> int:
         """Publishers on ``topic`` seen in the graph."""

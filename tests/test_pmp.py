@@ -29,17 +29,18 @@ def _vehicles():
 
 
 _CACHE: dict = {}
+FITS = ["two_branch", "quadratic"]  # our default (piecewise) model and the paper's single quadratics
 
 
-def _setup(name: str):
-    """(vehicle, model, NEDC demand, {engine_onoff: StrategyResult}) cached per vehicle."""
-    if name not in _CACHE:
+def _setup(name: str, fit: str = "two_branch"):
+    """(vehicle, model, NEDC demand, {engine_onoff: StrategyResult}) cached per vehicle and fit."""
+    if (name, fit) not in _CACHE:
         v = load_vehicle() if name == "default" else load_vehicle(name)
-        m = fit_convex_model(v)
+        m = fit_convex_model(v, fuel_fit=fit, electric_fit=fit)
         d = compute_demand(load_cycle("nedc"), v)
         res = {onoff: pmp.solve_pmp(v, d, engine_onoff=onoff, model=m) for onoff in (False, True)}
-        _CACHE[name] = (v, m, d, res)
-    return _CACHE[name]
+        _CACHE[(name, fit)] = (v, m, d, res)
+    return _CACHE[(name, fit)]
 
 
 def _frozen_window(m):
@@ -61,12 +62,12 @@ def _random_traction(v, m, n, rng, below_idle_share=0.2):
 def _h_on_grid(v, m, w, t, s, n_grid=20001, losses=False):
     """Min over a fine T_e grid of H_on on the feasible set, computed here from first principles."""
     k = m.speed_ratio_to_engine
-    a0, a1, a2, b0, b1, b2 = (float(c) for c in m.coefficients(w))
     w_eng = min(max(w, m.engine_idle_speed_radps), m.engine_max_speed_radps)
     t_eng = float(v.engine.max_torque_nm(w_eng))
     te = np.linspace(float(v.machine.min_torque_nm(k * w)), float(v.machine.max_torque_nm(k * w)), n_grid)
+    te = np.union1d(te, [0.0])  # the kink of the two-branch electric model
     ti = t - k * te
-    p = b0 + b1 * te + b2 * te**2 + m.accessory_power_w
+    p = m.electric_power_w(w, te) + m.accessory_power_w  # the model's own P_e (the max of its pieces)
     p_lo, p_hi = _frozen_window(m)
     ok = (ti >= 0) & (ti <= t_eng) & (p >= p_lo) & (p <= p_hi)
     if losses:
@@ -74,14 +75,17 @@ def _h_on_grid(v, m, w, t, s, n_grid=20001, losses=False):
         elec = s * m.ocv_v * i
     else:
         elec = s * p
-    h = a0 + a1 * ti + a2 * ti**2 + elec
+    h = m.fuel_power_w(w, ti) + elec
     return np.where(ok, h, np.inf), te, ok
 
 
+@pytest.mark.parametrize("fit", FITS)
 @pytest.mark.parametrize("losses", [False, True], ids=["lossless", "battery_losses"])
 @pytest.mark.parametrize("name", _vehicles())
-def test_clipped_eq28_minimises_h_on_over_a_grid(name, losses):
-    v, m, _, _ = _setup(name)
+def test_clipped_eq28_minimises_h_on_over_a_grid(name, losses, fit):
+    """Closed form == grid search of H_on: the paper's Eq. 28 clipped, and for the piecewise model Eq. 28
+    per interval of one piece pair (pmp.py docstring)."""
+    v, m, _, _ = _setup(name, fit)
     rng = np.random.default_rng(1)
     w, t, g = _random_traction(v, m, 150, rng)
     s = rng.uniform(1.0, 4.0, w.size)
@@ -93,14 +97,13 @@ def test_clipped_eq28_minimises_h_on_over_a_grid(name, losses):
         if not ok.any():
             continue  # demand beyond engine + machine + battery
         checked += 1
-        a0, a1, a2, b0, b1, b2 = (float(c) for c in m.coefficients(w[k]))
-        p = b0 + b1 * te[0] + b2 * te[0] ** 2 + m.accessory_power_w
+        p = float(m.electric_power_w(w[k], te[0])) + m.accessory_power_w
         if losses:
             i = (m.ocv_v - np.sqrt(m.ocv_v**2 - 4 * m.r_ohm * p)) / (2 * m.r_ohm)
             elec = s[k] * m.ocv_v * i
         else:
             elec = s[k] * p
-        h_pmp = a0 + a1 * ti[0] + a2 * ti[0] ** 2 + elec
+        h_pmp = float(m.fuel_power_w(w[k], ti[0])) + elec
         assert on[0] and tb[0] == 0.0
         assert ti[0] == pytest.approx(t[k] - te[0], abs=1e-9)  # k_em = 1 here; balanced
         step = grid[1] - grid[0]
@@ -109,20 +112,20 @@ def test_clipped_eq28_minimises_h_on_over_a_grid(name, losses):
     assert checked > 100
 
 
+@pytest.mark.parametrize("fit", FITS)
 @pytest.mark.parametrize("name", _vehicles())
-def test_engine_state_minimises_the_hamiltonian(name):
-    v, m, _, _ = _setup(name)
+def test_engine_state_minimises_the_hamiltonian(name, fit):
+    v, m, _, _ = _setup(name, fit)
     rng = np.random.default_rng(2)
     w, t, g = _random_traction(v, m, 3000, rng)
     s = 2.5
     on, ti, te, _ = pmp.pmp_decide(m, w, t, g, s, engine_onoff=True, vehicle=v)
     _, ti1, te1, _ = pmp.pmp_decide(m, w, t, g, s, engine_onoff=False, vehicle=v)
-    a0, a1, a2, b0, b1, b2 = m.coefficients(w)
     pa = m.accessory_power_w
-    h_on = a0 + a1 * ti1 + a2 * ti1**2 + s * (b0 + b1 * te1 + b2 * te1**2 + pa)
-    h_off = s * (b0 + b1 * t + b2 * t**2 + pa)
+    h_on = m.fuel_power_w(w, ti1) + s * (m.electric_power_w(w, te1) + pa)
+    p_off = m.electric_power_w(w, t) + pa
+    h_off = s * p_off
     p_lo, p_hi = _frozen_window(m)
-    p_off = b0 + b1 * t + b2 * t**2 + pa
     off_ok = (t <= v.machine.max_torque_nm(w)) & (p_off <= p_hi) & (p_off >= p_lo)
     expect_on = ~off_ok | (h_on <= h_off)
     assert np.array_equal(on, expect_on)
@@ -132,8 +135,9 @@ def test_engine_state_minimises_the_hamiltonian(name):
 
 @pytest.mark.parametrize("name", _vehicles())
 def test_thresholds_erratum(name):
-    """Where no limit is active the corrected thresholds are the Hamiltonian comparison; the printed ones are not."""
-    v, m, _, _ = _setup(name)
+    """Where no limit is active the corrected thresholds are the Hamiltonian comparison; the printed ones are not.
+    (Eq. 32-33 are the paper's single-quadratic formulas: checked on that variant.)"""
+    v, m, _, _ = _setup(name, "quadratic")
     assert m.speed_ratio_to_engine == 1.0
     rng = np.random.default_rng(3)
     n = 40000
@@ -161,10 +165,11 @@ def test_thresholds_erratum(name):
     assert np.count_nonzero(by_printed[free] != on[free]) > 0.05 * free.sum()
 
 
+@pytest.mark.parametrize("fit", FITS)
 @pytest.mark.parametrize("engine_onoff", [False, True], ids=["always_on", "onoff"])
 @pytest.mark.parametrize("name", _vehicles())
-def test_every_split_balances_and_the_plant_flags_nothing(name, engine_onoff):
-    v, m, d, res = _setup(name)
+def test_every_split_balances_and_the_plant_flags_nothing(name, engine_onoff, fit):
+    v, m, d, res = _setup(name, fit)
     r = res[engine_onoff]
     c = r.controls
     k = v.machine.speed_ratio_to_engine
@@ -188,7 +193,9 @@ def test_every_split_balances_and_the_plant_flags_nothing(name, engine_onoff):
     assert score.feasible
     assert np.all(plant.flags == 0), "the plant had to change a commanded split"
     assert abs(r.info["soe_final_model"] - 0.5) < 1e-4
-    assert abs(score.soe_final - 0.5) < 0.02  # the plant is not the convex model, but close
+    # the plant is not the convex model, but close; measured: <= 0.008 (paper's fits), 0.031 (two-branch,
+    # default vehicle on/off: the motoring branch through the origin underestimates small-torque P_e)
+    assert abs(score.soe_final - 0.5) < (0.02 if fit == "quadratic" else 0.04)
 
 
 @pytest.mark.parametrize("name", _vehicles())
@@ -201,20 +208,21 @@ def test_onoff_cuts_fuel_against_always_on(name):
     assert on_off.fuel_corrected_l_per_100km < 0.85 * on_always.fuel_corrected_l_per_100km
 
 
+@pytest.mark.parametrize("fit", FITS)
 @pytest.mark.parametrize("name", _vehicles())
-def test_switching_time_meets_the_target(name):
-    v, m, d, res = _setup(name)
+def test_switching_time_meets_the_target(name, fit):
+    v, m, d, res = _setup(name, fit)
     info = res[True].info
     s1, s2 = info["s1"], info["s2"]
-    assert s1 is not None and s1 < s2 and (s2 - s1) <= 1e-9 * s2
-    f1, f2 = pmp.final_soe_vs_s(m, d, [s1, s2], vehicle=v)
-    assert f1 < 0.5 < f2  # the target lies inside the jump of SoE_N(s)
-    assert d.time_s[0] <= info["switching_time_s"] <= d.time_s[-1] + d.dt_s[-1]
+    if fit == "quadratic" or name != "default":  # the default vehicle's piecewise model meets 0.5 at a continuous s
+        assert s1 is not None and s1 < s2 and (s2 - s1) <= 1e-9 * s2
+        f1, f2 = pmp.final_soe_vs_s(m, d, [s1, s2], vehicle=v)
+        assert f1 < 0.5 < f2  # the target lies inside the jump of SoE_N(s)
+        assert d.time_s[0] <= info["switching_time_s"] <= d.time_s[-1] + d.dt_s[-1]
     # recompute the convex model's SoE from the returned controls, independently of pmp.py
     c = res[True].controls
-    _, _, _, b0, b1, b2 = m.coefficients(d.shaft_speed_radps)
     te = c.motor_torque_nm
-    p = b0 + b1 * te + b2 * te**2 + m.accessory_power_w
+    p = m.electric_power_w(d.shaft_speed_radps, te) + m.accessory_power_w
     i = (m.ocv_v - np.sqrt(m.ocv_v**2 - 4 * m.r_ohm * p)) / (2 * m.r_ohm)
     soe_n = 0.5 - np.sum(m.ocv_v * i * d.dt_s) / m.energy_j
     assert abs(soe_n - 0.5) < 1e-4
@@ -277,10 +285,11 @@ def test_unreachable_target_and_bracket_edge_raise_clear_errors(monkeypatch):
         pmp.solve_pmp(v, d, model=m, soe_target=top, engine_onoff=False, respect_plant_battery=False)
 
 
+@pytest.mark.parametrize("fit", FITS)
 @pytest.mark.parametrize("use_vehicle", [True, False], ids=["vehicle_limits", "model_limits"])
 @pytest.mark.parametrize("name", _vehicles())
-def test_scalar_rule_equals_vectorised(name, use_vehicle):
-    v, m, _, _ = _setup(name)
+def test_scalar_rule_equals_vectorised(name, use_vehicle, fit):
+    v, m, _, _ = _setup(name, fit)
     veh = v if use_vehicle else None
     rule = pmp.ScalarPmpRule(m, veh)
     rng = np.random.default_rng(4)

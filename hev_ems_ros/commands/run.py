@@ -69,6 +69,13 @@ def print_run(loop: dict, out=sys.stdout) -> None:
     print(f"  fuel {s['fuel_g']:.2f} g = {s['fuel_l_per_100km']:.3f} L/100 km, SoE {s['soe_initial']:.4f} -> "
           f"{s['soe_final']:.4f}, fallbacks {s['fallbacks']}, saturated steps {s['saturated_steps']}, "
           f"EMS saturated replies {s['ems_saturated']}", file=out)
+    if s.get("fallbacks") or s.get("ignored_replies"):
+        print(f"  faults: fallback split on {s['fallbacks']} steps ({s.get('timeouts', 0)} without a reply in time, "
+              f"{s.get('invalid_replies', 0)} invalid replies); ignored replies {s['ignored_replies']} "
+              f"(late {s.get('late_replies', 0)}, duplicate {s.get('duplicate_replies', 0)}, "
+              f"wrong step {s.get('wrong_step_replies', 0)})", file=out)
+    for w in loop.get("warnings") or []:
+        print(f"  warning: {w}", file=out)
 
 
 def _us(v) -> str:
@@ -92,13 +99,24 @@ def print_check(data: dict, out=sys.stdout) -> None:
         print(f"  {label:14s} {r['fuel_l_per_100km']:8.3f} {r['fuel_corrected_l_per_100km']:8.3f} {gap_s} "
               f"{r['soe_final']:8.4f} {100 * r['engine_on_fraction']:6.1f} {r['feasible']!s:>8s}", file=out)
     t = data["truncation"]
+    if t["file_truncated"]:
+        print(f"  note: the bag was not closed (crash, kill, disk full): {t['note']}; checked up to its last "
+              f"complete chunk", file=out)
     if not t["complete"]:
         print(f"  note: the recording holds {t['steps_recorded']} of {t['steps_planned']} steps "
-              f"{'(file cut short)' if t['file_truncated'] else ''}", file=out)
+              f"(steps 0 to {t['steps_recorded'] - 1})", file=out)
+    if data.get("fallback_steps"):
+        print(f"  note: the sim applied its fallback split on {data['fallback_steps']} steps: "
+              f"{_ranges(data.get('fallback_step_ranges') or [])}", file=out)
     c = data["consistency"]
     if c["resim_soe_max_abs_diff"] > 1e-9 or c["replies_missing"]:
         print(f"  note: re-simulation differs by {c['resim_soe_max_abs_diff']:.3g} in SoE; "
               f"{c['replies_missing']} replies missing", file=out)
+
+
+def _ranges(ranges: list, limit: int = 10) -> str:
+    parts = [f"{a}" if a == b else f"{a}-{b}" for a, b in ranges[:limit]]
+    return ", ".join(parts) + (f", ... ({len(ranges) - limit} more ranges)" if len(ranges) > limit else "")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -123,6 +141,13 @@ def run(args: argparse.Namespace) -> int:
                            soe0=args.soe0, max_steps=args.max_steps, reply_timeout_s=args.reply_timeout,
                            executor=args.executor)
     loop_d = loop.to_dict()
+    if loop.recording_error:  # the run itself finished: its summary first, then the error
+        if args.json:
+            print(json.dumps({"bag": str(bag), "loop": loop_d}, indent=2, default=str))
+        else:
+            print_run(loop_d)
+        print(f"hev-ems run: error: {loop.recording_error} (hev-ems check {bag})", file=sys.stderr)
+        return 1
     if loop.interrupted:
         print(f"hev-ems run: interrupted after {loop.summary['steps']} steps; the bag {bag} is complete up to "
               f"there (hev-ems check {bag})", file=sys.stderr)

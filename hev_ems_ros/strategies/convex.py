@@ -64,7 +64,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..convex_model import ConvexModel, fit_convex_model
+from ..convex_model import ConvexModel, fit_convex_model, max_of_pieces
 from ..errors import InfeasibleError, SolverError, UserError
 from ..plant import Controls
 from ..vehicle.model import Vehicle
@@ -102,6 +102,15 @@ class StepData:
     b1: np.ndarray
     b2: np.ndarray
     k_em: float
+    # the model's pieces per step (convex_model.py), masked like a / b: (pieces, 3, N)
+    fuel_pieces: np.ndarray | None = None
+    elec_pieces: np.ndarray | None = None
+
+    def fuel_power_w(self, ti: np.ndarray) -> np.ndarray:
+        return max_of_pieces(self.fuel_pieces, ti)
+
+    def elec_power_w(self, te: np.ndarray) -> np.ndarray:
+        return max_of_pieces(self.elec_pieces, te)
 
 
 def step_data(vehicle: Vehicle, demand, engine_on: np.ndarray, model: ConvexModel) -> StepData:
@@ -130,12 +139,18 @@ def step_data(vehicle: Vehicle, demand, engine_on: np.ndarray, model: ConvexMode
     te_max = np.where(active, np.maximum(mach.max_torque_nm(w_e), 0.0), 0.0)
     _, _, _, b0, b1, b2 = model.coefficients(w)
     zero = np.zeros_like(w)
+    fp = model.fuel_pieces_at(w_eng)
+    fp[:, 0] = np.where(on, fp[:, 0], 0.0)
+    fp[:, 1] = np.where(drives, fp[:, 1], 0.0)
+    fp[:, 2] = np.where(drives, fp[:, 2], 0.0)
+    ep = np.where(active, model.electric_pieces_at(w), 0.0)
+    ep[:, 2] = np.maximum(ep[:, 2], 0.0)
     return StepData(
         dt_s=np.asarray(demand.dt_s, dtype=float), time_s=np.asarray(demand.time_s, dtype=float),
         shaft_speed_radps=w, shaft_torque_nm=t_dem, engine_on=on,
         drives=drives, engine_torque_max_nm=ti_max, machine_torque_min_nm=te_min, machine_torque_max_nm=te_max,
         a0=a0, a1=a1, a2=a2, b0=np.where(active, b0, zero), b1=np.where(active, b1, zero),
-        b2=np.where(active, np.maximum(b2, 0.0), zero), k_em=k_em)
+        b2=np.where(active, np.maximum(b2, 0.0), zero), k_em=k_em, fuel_pieces=fp, elec_pieces=ep)
 
 
 def _quad_min(b0, b1, b2, lo, hi):
@@ -144,6 +159,27 @@ def _quad_min(b0, b1, b2, lo, hi):
         vertex = np.where(b2 > 0.0, -b1 / (2.0 * b2), np.where(b1 > 0.0, lo, hi))
     t = np.clip(vertex, lo, hi)
     return b0 + b1 * t + b2 * t * t
+
+
+def _pieces_min(pieces: np.ndarray, lo, hi):
+    """min over [lo, hi] of the max of convex quadratic pieces (pieces, 3, N), elementwise: the minimum
+    is at an end, at a piece's vertex or at a crossing of two pieces (all tried, exact)."""
+    cands = [lo, hi]
+    for j in range(pieces.shape[0]):
+        b1, b2 = pieces[j, 1], pieces[j, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cands.append(np.where(b2 > 0.0, -b1 / np.where(b2 > 0.0, 2.0 * b2, 1.0), lo))
+        for i in range(j + 1, pieces.shape[0]):
+            d = pieces[i] - pieces[j]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                disc = d[1] * d[1] - 4.0 * d[2] * d[0]
+                sq = np.sqrt(np.where(disc >= 0.0, disc, 0.0))
+                for sign in (1.0, -1.0):
+                    r = np.where(d[2] != 0.0, (-d[1] + sign * sq) / np.where(d[2] != 0.0, 2.0 * d[2], 1.0),
+                                 np.where(d[1] != 0.0, -d[0] / np.where(d[1] != 0.0, d[1], 1.0), lo))
+                    cands.append(np.where(np.isfinite(r) & (disc >= 0.0), r, lo))
+    t = np.clip(np.stack(cands), lo, hi)
+    return np.min(max_of_pieces(pieces[:, :, None, :], t), axis=0)
 
 
 def _current_for_power(ocv: float, r: float, p: np.ndarray) -> np.ndarray:
@@ -184,7 +220,7 @@ def check_feasibility(data: StepData, model: ConvexModel, soe0: float, soe_targe
     te_lo = np.maximum(data.machine_torque_min_nm,
                        (data.shaft_torque_nm - data.engine_torque_max_nm) / data.k_em)
     te_lo = np.minimum(te_lo, data.machine_torque_max_nm)
-    p_need = _quad_min(data.b0, data.b1, data.b2, te_lo, data.machine_torque_max_nm) + model.accessory_power_w
+    p_need = _pieces_min(data.elec_pieces, te_lo, data.machine_torque_max_nm) + model.accessory_power_w
     over = p_need > p_hi * (1.0 + 1e-9)
     if np.any(over):
         k = int(np.argmax(over))
@@ -256,14 +292,28 @@ def build_problem(data: StepData, model: ConvexModel, soe0: float, soe_target: f
     alpha = X_SCALE * ocv * is_ * dt / model.energy_j
     c = data.drives.astype(float)
 
-    fuel = (cp.sum(cp.multiply(dt * data.a1 * ts / J_SCALE_J, ti))
-            + cp.sum(cp.multiply(dt * data.a2 * ts * ts / J_SCALE_J, cp.square(ti)))
-            + float(np.sum(dt * data.a0)) / J_SCALE_J)
+    fp, ep = data.fuel_pieces, data.elec_pieces
+    cones = {}
+    if fp.shape[0] == 1:  # the paper's objective (Eq. 25 summed)
+        fuel = (cp.sum(cp.multiply(dt * fp[0, 1] * ts / J_SCALE_J, ti))
+                + cp.sum(cp.multiply(dt * fp[0, 2] * ts * ts / J_SCALE_J, cp.square(ti)))
+                + float(np.sum(dt * fp[0, 0])) / J_SCALE_J)
+        pf = None
+    else:  # epigraph of the max of the fuel pieces: P_f >= c0_i + c1_i T_i + c2_i T_i^2 for every piece i
+        pf = cp.Variable(n, name="fuel_power")
+        fuel = cp.sum(cp.multiply(dt * ps / J_SCALE_J, pf))
+        for piece in range(fp.shape[0]):
+            qf = pf - fp[piece, 0] / ps - cp.multiply(fp[piece, 1] * ts / ps, ti)
+            uf = cp.multiply(np.sqrt(fp[piece, 2] / ps) * ts, ti)
+            cones[f"fuel_power_{piece}"] = cp.SOC(qf + 1.0, cp.vstack([2.0 * uf, qf - 1.0]), axis=0)
     tb = data.shaft_torque_nm / ts - data.k_em * te - cp.multiply(c, ti)  # friction brake, scaled
     reward = cp.sum(cp.multiply(brake_reward * dt * data.shaft_speed_radps * ts / J_SCALE_J, tb))  # tb <= 0
-    # P_e >= b0 + b1 T_e + b2 T_e^2 (scaled):  q1 = P_e - b0 - b1 T_e >= (sqrt(b2) T_e)^2
-    q1 = pe - data.b0 / ps - cp.multiply(data.b1 * ts / ps, te)
-    u1 = cp.multiply(np.sqrt(data.b2 / ps) * ts, te)
+    # P_e >= b0 + b1 T_e + b2 T_e^2 for every piece (scaled):  q1 = P_e - b0 - b1 T_e >= (sqrt(b2) T_e)^2
+    for j in range(ep.shape[0]):
+        q1 = pe - ep[j, 0] / ps - cp.multiply(ep[j, 1] * ts / ps, te)
+        u1 = cp.multiply(np.sqrt(ep[j, 2] / ps) * ts, te)
+        cones["machine_power" if j == 0 else f"machine_power_{j}"] = cp.SOC(q1 + 1.0, cp.vstack([2.0 * u1, q1 - 1.0]),
+                                                                              axis=0)
     # P_e + P_aux <= OCV i - R i^2 (scaled):  q2 = OCV i - P_e - P_aux >= (sqrt(R) i)^2
     q2 = ocv * is_ / ps * i - pe - model.accessory_power_w / ps
     u2 = np.sqrt(r / ps) * is_ * i
@@ -273,7 +323,7 @@ def build_problem(data: StepData, model: ConvexModel, soe0: float, soe_target: f
         "engine_hi": ti <= data.engine_torque_max_nm / ts,
         "machine_lo": te >= data.machine_torque_min_nm / ts,
         "machine_hi": te <= data.machine_torque_max_nm / ts,
-        "machine_power": cp.SOC(q1 + 1.0, cp.vstack([2.0 * u1, q1 - 1.0]), axis=0),
+        **cones,
         "battery_power": cp.SOC(q2 + 1.0, cp.vstack([2.0 * u2, q2 - 1.0]), axis=0),
         "current_lo": i >= model.i_min_a / is_,
         "current_hi": i <= i_hi / is_,
@@ -284,7 +334,7 @@ def build_problem(data: StepData, model: ConvexModel, soe0: float, soe_target: f
         "soe_final": x[n] == X_SCALE * soe_target,
     }
     problem = cp.Problem(cp.Minimize(fuel + reward), list(cons.values()))
-    return problem, {"ti": ti, "te": te, "pe": pe, "i": i, "x": x, "fuel": fuel, "cons": cons, "i_hi": i_hi}
+    return problem, {"ti": ti, "te": te, "pe": pe, "i": i, "x": x, "fuel": fuel, "cons": cons, "i_hi": i_hi, "pf": pf}
 
 
 def split_controls(data: StepData, ti_nm: np.ndarray, te_nm: np.ndarray) -> Controls:
@@ -365,7 +415,7 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
     slack = relaxation_slacks(data, model, te, pe, i)
     s_out = equivalence_factor_from_dual(v["cons"]["dynamics"].dual_value, model)
     dt = data.dt_s
-    fuel_w = data.a0 + data.a1 * ti + data.a2 * ti * ti
+    fuel_w = data.fuel_power_w(ti)
     fuel_g = float(np.sum(fuel_w * dt) / model.fuel_lhv_j_per_g)
     brake_j = float(np.sum(-np.minimum(controls.brake_torque_nm, 0.0) * data.shaft_speed_radps * dt))
     per_step = {
@@ -413,7 +463,7 @@ def relaxation_slacks(data: StepData, model: ConvexModel, te_nm, pe_w, i_a, tol_
     machine: P_e - (b0 + b1 T_e + b2 T_e^2); battery: OCV i - R i^2 - (P_e + P_aux). Both ~0 (solver
     tolerance, ~1e-6 W) where the relaxation is tight.
     """
-    fit = data.b0 + data.b1 * te_nm + data.b2 * te_nm * te_nm
+    fit = data.elec_power_w(te_nm)
     slack_pe = pe_w - fit
     slack_batt = model.ocv_v * i_a - model.r_ohm * i_a * i_a - (pe_w + model.accessory_power_w)
     out = {"slack_tolerance_w": tol_w}

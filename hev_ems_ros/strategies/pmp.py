@@ -117,7 +117,7 @@ class PmpSteps:
     r_ohm: float
     fp: np.ndarray | None = None  # fuel pieces (P_f, 3, N), c0 at idle where the engine cannot drive
     ep: np.ndarray | None = None  # electric pieces (P_e, 3, N)
-    multi: "_Multi | None" = None  # s-independent data of the piecewise rule (None: one piece each)
+    multi: "_Multi | None" = None  # piecewise rule, traction steps only (None: one piece each)
 
     def elec_power(self, te: np.ndarray) -> np.ndarray:
         """Modelled P_e(T_e) of every step (the max of the electric pieces), W, without P_aux."""
@@ -126,19 +126,24 @@ class PmpSteps:
 
 @dataclass
 class _Multi:
-    """Piecewise rule: Eq. 28's s-free parts per fuel piece and the breakpoint candidates."""
+    """Piecewise rule, s-independent part: [lo, hi] cut at the sorted breakpoints into M intervals in
+    each of which one (fuel, electric) piece pair is active, so that there
 
-    fp: np.ndarray  # (P_f, 3, n)
-    ep: np.ndarray  # (P_e, 3, n)
-    n0: np.ndarray  # (P_f, n): 2 k c2_i T_dem + k c1_i
-    d0: np.ndarray  # (P_f, n): k^2 c2_i
-    bp_te: np.ndarray  # (B, n) breakpoints inside [lo, hi] (ends, T_e = 0, piece crossings)
-    bp_f: np.ndarray  # (B, n) fuel power there
-    bp_p: np.ndarray  # (B, n) P_batt there
+        H_on(T_e) = alpha + s beta + (gamma + s delta) T_e + (eps + s zeta) T_e^2      (arrays (M, n)).
+    """
+
+    x_lo: np.ndarray  # (M, n) interval ends
+    x_hi: np.ndarray
+    alpha: np.ndarray  # fuel part of the active pair, expanded in T_e
+    gamma: np.ndarray
+    eps: np.ndarray
+    beta: np.ndarray  # P_batt part (P_aux included)
+    delta: np.ndarray
+    zeta: np.ndarray
 
     def take(self, sel) -> "_Multi":
-        return _Multi(self.fp[:, :, sel], self.ep[:, :, sel], self.n0[:, sel], self.d0[:, sel], self.bp_te[:, sel],
-                      self.bp_f[:, sel], self.bp_p[:, sel])
+        return _Multi(*(getattr(self, f)[:, sel] for f in ("x_lo", "x_hi", "alpha", "gamma", "eps", "beta", "delta",
+                                                            "zeta")))
 
 
 def _roots(a, b, c):
@@ -152,48 +157,95 @@ def _roots(a, b, c):
     return r1, r2
 
 
-def _multi_data(fp, ep, t_dem, lo, hi, ti_max, k: float, pa: float) -> _Multi:
-    n0 = np.stack([2.0 * k * fp[i, 2] * t_dem + k * fp[i, 1] for i in range(fp.shape[0])])
-    d0 = np.stack([k * k * fp[i, 2] for i in range(fp.shape[0])])
+def _breakpoints(fp, ep, t_dem, lo, hi, k: float) -> np.ndarray:
+    """Sorted (B, n): lo, hi, T_e = 0 and every crossing of two fuel pieces (as T_e) or two electric
+    pieces, clipped to [lo, hi] (a missing root counts as lo)."""
     cands = [lo, hi, np.zeros_like(lo)]
-    for pieces, to_te in ((fp, lambda x: (t_dem - x) / k), (ep, lambda x: x)):
+    for pieces, fuel in ((fp, True), (ep, False)):
         for i in range(pieces.shape[0]):
             for j in range(i + 1, pieces.shape[0]):
                 d = pieces[i] - pieces[j]
                 for r in _roots(d[2], d[1], d[0]):
-                    cands.append(np.where(np.isfinite(r), to_te(r), lo))
-    bp = np.minimum(np.maximum(np.stack(cands), lo), hi)
-    ti = np.minimum(t_dem - k * bp, ti_max)
-    return _Multi(fp, ep, n0, d0, bp, max_of_pieces(fp, ti), max_of_pieces(ep, bp) + pa)
+                    cands.append(np.where(np.isfinite(r), (t_dem - r) / k if fuel else r, lo))
+    return np.sort(np.minimum(np.maximum(np.stack(cands), lo), hi), axis=0)
 
 
-def _best_on_multi(mu: _Multi, t_dem, lo, hi, ti_max, k: float, pa: float, s):
-    """argmin of H_on = P_fuel(T_dem - k T_e) + s P_batt(T_e) over [lo, hi] for piecewise models (exact).
-
-    ``s`` scalar or per step. Candidates: Eq. 28 of every (fuel, electric) pair, clipped; then the
-    breakpoints. The first smallest wins (so ties keep the Eq. 28 point).
-    """
-    cands = []
-    for i in range(mu.fp.shape[0]):
-        for j in range(mu.ep.shape[0]):
-            cands.append(np.minimum(np.maximum(_te_star(mu.n0[i], mu.d0[i], mu.ep[j, 1], mu.ep[j, 2], s), lo), hi))
-    te = np.stack(cands)
-    ti = np.minimum(t_dem - k * te, ti_max)
-    h = max_of_pieces(mu.fp, ti) + s * (max_of_pieces(mu.ep, te) + pa)
-    h_all = np.concatenate([h, mu.bp_f + s * mu.bp_p])
-    te_all = np.concatenate([te, mu.bp_te])
-    idx = np.argmin(h_all, axis=0)
-    return np.take_along_axis(te_all, idx[None, :], axis=0)[0]
+def _active(pieces, x):
+    """Coefficients (c0, c1, c2) of the (first) largest piece at each x (pieces (P, 3, n), x (M, n))."""
+    c = [np.broadcast_to(pieces[0, n], x.shape) for n in range(3)]
+    best = pieces[0, 0] + x * (pieces[0, 1] + pieces[0, 2] * x)
+    for i in range(1, pieces.shape[0]):
+        v = pieces[i, 0] + x * (pieces[i, 1] + pieces[i, 2] * x)
+        better = v > best
+        best = np.where(better, v, best)
+        c = [np.where(better, pieces[i, n], c[n]) for n in range(3)]
+    return c
 
 
-def _best_on_multi_losses(mu: _Multi, t_dem, lo, hi, ti_max, k, pa, s, ocv, r):
-    """Battery-loss variant: fixed point of the lossless rule at s_eff = s OCV di/dP (module docstring)."""
-    te = _best_on_multi(mu, t_dem, lo, hi, ti_max, k, pa, s)
+def _multi_data(fp, ep, t_dem, lo, hi, ti_max, k: float, pa: float) -> _Multi:
+    bp = _breakpoints(fp, ep, t_dem, lo, hi, k)
+    x_lo, x_hi = bp[:-1], bp[1:]
+    # drop empty intervals (their ends belong to a neighbour), keep as many rows as the busiest step needs
+    empty = ~(x_hi > x_lo)
+    empty[0] &= ~np.all(empty, axis=0)  # a step with lo == hi keeps its first (empty) interval
+    order = np.argsort(empty, axis=0, kind="stable")
+    x_lo, x_hi = np.take_along_axis(x_lo, order, axis=0), np.take_along_axis(x_hi, order, axis=0)
+    rows = max(int(np.max(np.sum(~empty, axis=0))), 1) if empty.size else 1
+    x_lo, x_hi = x_lo[:rows], x_hi[:rows]
+    n_used = np.sum(~empty, axis=0)
+    pad = np.arange(rows)[:, None] >= np.maximum(n_used, 1)[None, :]  # rows beyond a step's own: repeat its first
+    x_lo, x_hi = np.where(pad, x_lo[0], x_lo), np.where(pad, x_hi[0], x_hi)
+    mid = 0.5 * (x_lo + x_hi)
+    c0, c1, c2 = _active(fp, np.minimum(t_dem - k * mid, ti_max))
+    b0, b1, b2 = _active(ep, mid)
+    return _Multi(x_lo, x_hi, alpha=c0 + t_dem * (c1 + c2 * t_dem), gamma=-k * (c1 + 2.0 * c2 * t_dem), eps=k * k * c2,
+                  beta=b0 + pa, delta=b1, zeta=b2)
+
+
+def _best_on_multi(mu: _Multi, s):
+    """argmin of H_on over [lo, hi] for piecewise models (exact: H_on is convex and one quadratic per
+    interval): Eq. 28 of each interval's pair clipped to the interval, the smallest H wins (the first
+    on ties). ``s`` scalar or per step."""
+    g = mu.gamma + s * mu.delta
+    e = mu.eps + s * mu.zeta
+    with np.errstate(divide="ignore", invalid="ignore"):
+        te = np.where(e > 0.0, -g / np.where(e > 0.0, 2.0 * e, 1.0), np.where(g <= 0.0, np.inf, -np.inf))
+    te = np.minimum(np.maximum(te, mu.x_lo), mu.x_hi)
+    h = mu.alpha + s * mu.beta + te * (g + e * te)
+    best_t, best_h = te[0], h[0]
+    for m in range(1, te.shape[0]):
+        better = h[m] < best_h
+        best_t = np.where(better, te[m], best_t)
+        best_h = np.where(better, h[m], best_h)
+    return best_t
+
+
+def _best_on_multi_losses(mu: _Multi, s: float, ocv: float, r: float):
+    """Battery-loss variant for piecewise models: H = P_fuel + s OCV i(P_batt) is convex and smooth
+    inside each interval (one piece pair): projected Newton there from the interval's lossless Eq. 28
+    point, then the interval with the smallest H (exact to Newton's convergence)."""
+    g = mu.gamma + s * mu.delta
+    e = mu.eps + s * mu.zeta
+    with np.errstate(divide="ignore", invalid="ignore"):
+        te = np.where(e > 0.0, -g / np.where(e > 0.0, 2.0 * e, 1.0), np.where(g <= 0.0, np.inf, -np.inf))
+    te = np.minimum(np.maximum(te, mu.x_lo), mu.x_hi)
     for _ in range(NEWTON_STEPS):
-        p = max_of_pieces(mu.ep, te) + pa
-        s_eff = s * ocv / np.sqrt(np.maximum(ocv * ocv - 4.0 * r * p, 1e-12))
-        te = _best_on_multi(mu, t_dem, lo, hi, ti_max, k, pa, s_eff)
-    return te
+        p = mu.beta + te * (mu.delta + mu.zeta * te)
+        root = np.sqrt(np.maximum(ocv * ocv - 4.0 * r * p, 1e-12))
+        dp = mu.delta + 2.0 * mu.zeta * te
+        grad = mu.gamma + 2.0 * mu.eps * te + s * ocv * dp / root
+        hess = 2.0 * mu.eps + s * ocv * (2.0 * r / root**3 * dp * dp + 2.0 * mu.zeta / root)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = np.where(hess > 0.0, grad / np.where(hess > 0.0, hess, 1.0), 0.0)
+        te = np.minimum(np.maximum(te - step, mu.x_lo), mu.x_hi)
+    p = mu.beta + te * (mu.delta + mu.zeta * te)
+    h = mu.alpha + te * (mu.gamma + mu.eps * te) + s * ocv * _current(p, ocv, r)
+    best_t, best_h = te[0], h[0]
+    for m in range(1, te.shape[0]):
+        better = h[m] < best_h
+        best_t = np.where(better, te[m], best_t)
+        best_h = np.where(better, h[m], best_h)
+    return best_t
 
 
 def battery_power_limits_w(model: ConvexModel) -> tuple[float, float]:
@@ -313,7 +365,9 @@ def prepare_steps(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear,
     pa = model.accessory_power_w
     if single:  # the paper's rule: a, b are the pieces
         a1, a2, b0, b1, b2 = fp[0, 1], fp[0, 2], ep[0, 0], ep[0, 1], ep[0, 2]
-    multi = None if single else _multi_data(fp, ep, t, lo, hi, ti_max, k, pa)
+    # piecewise rule: only traction steps depend on s (``_Multi`` holds those, in order)
+    multi = None if single else _multi_data(fp[:, :, traction], ep[:, :, traction], t[traction], lo[traction],
+                                            hi[traction], ti_max[traction], k, pa)
     return PmpSteps(k_em=k, w=w, t_dem=t, a0=a0, a1=a1, a2=a2, b0=b0, b1=b1, b2=b2, standstill=standstill,
                     braking=braking, traction=traction, te_lo=lo, te_hi=hi, on_ok=on_ok, te_off=te_off,
                     off_ok=off_ok, te_brake=te_brake, ti_max=ti_max,
@@ -391,11 +445,11 @@ def decide_steps(st: PmpSteps, s: float, engine_onoff: bool = True, battery_loss
         te_on = np.minimum(np.maximum(_te_star(st.n0, st.d0, st.b1, st.b2, s), st.te_lo), st.te_hi)
         if battery_losses:
             te_on = _newton_losses(st, s, te_on)
-    elif battery_losses:
-        te_on = _best_on_multi_losses(st.multi, st.t_dem, st.te_lo, st.te_hi, st.ti_max, k, st.p_aux_w, s,
-                                      st.ocv_v, st.r_ohm)
     else:
-        te_on = _best_on_multi(st.multi, st.t_dem, st.te_lo, st.te_hi, st.ti_max, k, st.p_aux_w, s)
+        te_on = st.te_lo.copy()  # (not used off traction)
+        tr = st.traction
+        te_on[tr] = (_best_on_multi_losses(st.multi, s, st.ocv_v, st.r_ohm) if battery_losses
+                     else _best_on_multi(st.multi, s))
     ti_on = np.minimum(st.t_dem - k * te_on, st.ti_max)
     p_on = max_of_pieces(st.ep, te_on) + st.p_aux_w
     p_off = st.p_off
@@ -678,7 +732,7 @@ class _SoeModel:
                     "ti_max")}
         self._c["h_off_p"] = np.where(self._c["off_ok"], self._c["p_off"], np.inf)
         self._fp, self._ep = steps.fp[:, :, tr], steps.ep[:, :, tr]
-        self._mu = None if steps.multi is None else steps.multi.take(tr)
+        self._mu = steps.multi
         self._c["w"] = steps.ocv_v * self.dt[tr] / energy_j
         self._k_ocv2 = steps.ocv_v * steps.ocv_v
         self._4r = 4.0 * steps.r_ohm
@@ -704,8 +758,7 @@ class _SoeModel:
         if self._mu is None:
             te = np.minimum(np.maximum(_te_star(c["n0"], c["d0"], c["b1"], c["b2"], s), c["te_lo"]), c["te_hi"])
         else:
-            te = _best_on_multi(self._mu, c["t_dem"], c["te_lo"], c["te_hi"], c["ti_max"], self.st.k_em,
-                                self.st.p_aux_w, s)
+            te = _best_on_multi(self._mu, s)
         p = max_of_pieces(self._ep, te) + self.st.p_aux_w
         if self.onoff:
             ti = np.minimum(c["t_dem"] - self.st.k_em * te, c["ti_max"])
@@ -726,13 +779,13 @@ def final_soe_vs_s(model: ConvexModel, demand, s_values, soe0: float = 0.5, engi
     return np.array([sm.final(float(s)) for s in np.atleast_1d(s_values)])
 
 
-def _bracket(sm: _SoeModel, target: float):
+def _bracket(sm: _SoeModel, target: float, start: tuple[float, float] = (1.0, 4.0)):
     """(s_lo, SoE_N(s_lo), s_hi, SoE_N(s_hi)) with SoE_N(s_lo) < target < SoE_N(s_hi), s in [0, S_MAX].
 
     Starts from [1, 4] and widens geometrically; raises InfeasibleError naming the reachable range
     when even [0, S_MAX] does not bracket the target.
     """
-    s_lo, s_hi = min(1.0, 0.25 * S_MAX), min(4.0, S_MAX)
+    s_lo, s_hi = min(start[0], 0.25 * S_MAX), min(start[1], S_MAX)
     f_lo, f_hi = sm.final(s_lo), sm.final(s_hi)
     while f_lo > target:
         if s_lo == 0.0:
@@ -801,29 +854,49 @@ def _switch(st: PmpSteps, sm: _SoeModel, r1, r2, target: float, time_s: np.ndarr
     return (on, ti, te, tb), m, t_s
 
 
-def solve_equivalence_factor(st: PmpSteps, sm: _SoeModel, target: float, time_s, dt_s):
-    """s* by bisection on the final SoE (checked bracket), with the switching time at a jump.
+def solve_equivalence_factor(st: PmpSteps, sm: _SoeModel, target: float, time_s, dt_s, s_hint: float | None = None):
+    """s* on the final SoE (checked bracket), with the switching time at a jump.
 
-    Returns (EquivalenceFactor, (engine_on, T_i, T_e, T_brake)).
+    Safeguarded regula falsi (Illinois) while SoE_N(s) behaves continuously (it halves the bracket at
+    least every two steps), plain bisection from the first step that does not: a jump (on/off) is then
+    bracketed to S_REL_TOL as before. ``s_hint`` (e.g. the s* of a previous pass) narrows the first
+    bracket to +-5 % around it (still checked and widened). Returns (EquivalenceFactor, (engine_on,
+    T_i, T_e, T_brake)).
     """
-    s_lo, f_lo, s_hi, f_hi = _bracket(sm, target)
+    start = (1.0, 4.0) if s_hint is None or not (0.0 < s_hint < S_MAX) else (0.95 * s_hint, 1.05 * s_hint)
+    s_lo, f_lo, s_hi, f_hi = _bracket(sm, target, start)
     outer_lo, outer_hi = s_lo == 0.0, s_hi >= S_MAX  # the bracket reached the edge of [0, S_MAX]
     s_star = None
     if abs(f_lo - target) <= SOE_TOL:
         s_star = s_lo
     elif abs(f_hi - target) <= SOE_TOL:
         s_star = s_hi
+    regula, g_lo, g_hi, side, width_2 = True, f_lo - target, f_hi - target, 0, [math.inf, math.inf]
     while s_star is None:
         mid = 0.5 * (s_lo + s_hi)
         if not (s_lo < mid < s_hi) or s_hi - s_lo <= S_REL_TOL * s_hi:
             break
+        if regula:
+            if s_hi - s_lo > 0.5 * width_2[0]:  # two steps without halving: a jump or worse, bisect from now on
+                regula = False
+            else:
+                x = s_lo - g_lo * (s_hi - s_lo) / (g_hi - g_lo)
+                if s_lo < x < s_hi:
+                    mid = x
+            width_2 = [width_2[1], s_hi - s_lo]
         f_mid = sm.final(mid)
         if abs(f_mid - target) <= SOE_TOL:
             s_star = mid
         elif f_mid < target:
             s_lo, f_lo = mid, f_mid
+            g_lo = f_mid - target
+            g_hi = 0.5 * g_hi if side == -1 else g_hi  # Illinois: the kept end twice in a row
+            side = -1
         else:
             s_hi, f_hi = mid, f_mid
+            g_hi = f_mid - target
+            g_lo = 0.5 * g_lo if side == 1 else g_lo
+            side = 1
     if s_star is not None:
         if (outer_lo and s_star <= 1e-9) or (outer_hi and s_star >= S_MAX * (1.0 - 1e-9)):
             raise SolverError(f"equivalence factor converged to the edge of its bracket (s = {s_star:.6g}, "
@@ -912,7 +985,7 @@ def solve_pmp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = 
             window = "frozen + plant (2 passes)"
             st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle, bw)
             sm = _SoeModel(st, demand.dt_s, model.energy_j, soe0, engine_onoff, battery_losses)
-            ef, (on, ti, te, tb) = solve_equivalence_factor(st, sm, target, demand.time_s, demand.dt_s)
+            ef, (on, ti, te, tb) = solve_equivalence_factor(st, sm, target, demand.time_s, demand.dt_s, s_hint=ef.s)
             soe = _soe_trajectory(st, sm, te, soe0)
             iterations += ef.iterations
             violated = _plant_battery_window(vehicle, model, st, te, soe[:-1])[0]

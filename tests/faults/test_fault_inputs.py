@@ -127,9 +127,9 @@ def cycle_texts(draw) -> str:
         elif op == "swap":
             j = draw(st.integers(0, len(rows) - 1))
             rows[i], rows[j] = rows[j], rows[i]
-        elif op == "step":
+        elif op == "step" and rows[i]:
             rows[i][0] = f"{float(i) * dt + draw(st.floats(-3, 3, allow_nan=False)):g}"
-        elif op == "short":
+        elif op == "short" and rows[i]:
             rows[i] = rows[i][:-1]
         elif op == "long":
             rows[i] = rows[i] + [draw(GARBAGE_CELLS)]
@@ -301,7 +301,7 @@ def mutated(draw, doc):
     """``doc`` with 1-3 mutations: delete a key, set a garbage value, or scale a number (sign, size)."""
     doc = copy.deepcopy(doc)
     if draw(st.integers(0, 40)) == 0:
-        return draw(GARBAGE_VALUES)  # the whole document replaced
+        return copy.deepcopy(draw(GARBAGE_VALUES))  # the whole document replaced
     for _ in range(draw(st.integers(1, 3))):
         paths = leaf_paths(doc)
         if not paths:
@@ -315,13 +315,17 @@ def mutated(draw, doc):
         if op == "delete":
             del parent[key]
         elif op == "set":
-            parent[key] = draw(GARBAGE_VALUES)
+            parent[key] = copy.deepcopy(draw(GARBAGE_VALUES))  # never share sampled_from's objects
         else:
             value = parent[key]
             if isinstance(value, (int, float)) and not isinstance(value, bool):
-                parent[key] = value * draw(st.sampled_from([-1, 0, 1e-6, 1e6, 1e300, -1e300, 0.5, 2]))
+                factor = draw(st.sampled_from([-1, 0, 1e-6, 1e6, 1e300, -1e300, 0.5, 2]))
+                try:
+                    parent[key] = value * factor
+                except OverflowError:  # a huge integer set by an earlier mutation
+                    parent[key] = float("inf")
             else:
-                parent[key] = draw(GARBAGE_VALUES)
+                parent[key] = copy.deepcopy(draw(GARBAGE_VALUES))
     return doc
 
 
