@@ -808,10 +808,9 @@ class BagReader:
         if run is None:
             raise UserError(f"bag {self.path} has no hev-ems run information (metadata "
                             f"{RUN_METADATA!r}); was it recorded by `hev-ems run`?")
-        bad = [n for n in self.corrupt_attachments
-               if n.startswith((VEHICLE_ATTACHMENT_PREFIX, CYCLE_ATTACHMENT_PREFIX))]
-        if bad:
-            raise UserError(f"bag {self.path}: the attachment {bad[0]!r} is corrupt (checksum mismatch)")
+        if self.corrupt_attachments:  # (a flipped byte may have hit the name too)
+            raise UserError(f"bag {self.path}: the attachment {self.corrupt_attachments[0]!r} is corrupt "
+                            "(checksum mismatch)")
         atts = self.attachments
         cycle_key = run.get("cycle_attachment", "")
         if cycle_key not in atts:
@@ -824,6 +823,9 @@ class BagReader:
             raise UserError(f"bag {self.path}: EMS parameters are not valid JSON: {exc}") \
                 from None
         main = run.get("vehicle_main", "")
+        if main and main not in atts:
+            raise UserError(f"bag {self.path}: the vehicle attachment {main!r} named in the run information "
+                            "is missing")
         known = {"format", "cycle_name", "cycle_attachment", "vehicle_name", "vehicle_main",
                  "params_json"}
         return RunInfo(

@@ -27,16 +27,19 @@ in docs/CONVEX_MODEL_GAP.md). The strategies use the model's PIECES: at each spe
 the MAX of one or two convex quadratics (each with its own coefficients per node, interpolated in w), so
 it stays convex and the convex program stays a convex program (one cone per piece and step):
 
-- ``electric_fit="two_branch"`` (default): P_e >= max(q_gen(T_e), q_mot(T_e)), q_gen fitted on
+- ``electric_fit="two_branch"``: P_e >= max(q_gen(T_e), q_mot(T_e)), q_gen fitted on
   [T_min, 0], q_mot on [0, T_max], each through the origin (c0 = 0: the plant's P_e(0) = 0) with
-  c2 >= 0. The machine's P_e has a kink at T_e = 0 (slope w / eta motoring, w eta generating); the
+  c2 >= 0, their order enforced over the whole torque range (``_uncross``: no wrong crossing, so
+  the max is q_gen on the generating side and q_mot on the motoring side). The machine's P_e has a kink at T_e = 0 (slope w / eta motoring, w eta generating); the
   single quadratic runs through it with slope ~w and a spurious b0 > 0, so small motoring looks cheap
   and small generating lucrative. ``"quadratic"``: the paper's single quadratic (Eq. 26).
-- ``fuel_fit="two_branch"`` (default): max of two quadratics with a split torque chosen per node
+- ``fuel_fit="two_branch"``: max of two quadratics with a split torque chosen per node
   (least squares of the max over the whole range; the single quadratic when that is better). Maps
   with a full-load enrichment knee (the Insight: linear to ~70 % load, then steep) are far from one
   parabola. ``"quadratic"``: the paper's Eq. 25.
 
+Default for now: "quadratic" (the paper's) for both, so that recorded runs and the online EMS tuning
+stay as they were; "two_branch" for both cuts the gap to DP on every measured case (the doc above).
 ``a0..b2`` are ALWAYS the paper's single quadratics (Eq. 25-26, what ``coefficients`` returns and
 ``hev-ems fit`` prints); ``fuel_pieces`` / ``electric_pieces`` (shape (pieces, nodes, 3): c0, c1, c2)
 are what ``fuel_power_w`` / ``electric_power_w`` evaluate and the strategies use. With both fits
@@ -259,6 +262,51 @@ def fit_quadratic_origin_nonneg(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.stack([np.zeros(x.shape[0]), c[:, 0] / s, c[:, 1] / s**2], axis=1) + 0.0
 
 
+def _uncross(gen: np.ndarray, mot: np.ndarray, t_gen: np.ndarray, p_gen: np.ndarray, t_mot: np.ndarray,
+              p_mot: np.ndarray, iterations: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Make max(q_gen, q_mot) equal q_gen on [T_min, 0] and q_mot on [0, T_max] (no wrong crossing).
+
+    With both pieces through the origin, q_mot - q_gen = T D(T), D(T) = (c1m - c1g) + (c2m - c2g) T,
+    linear: the pieces are in the right order on the whole range iff D(T_min) >= 0 and D(T_max) >= 0.
+    A violated end lowers the curvature of the offending piece to the bound and refits its slope
+    (least squares with c2 fixed); rows still violated after a few rounds (none on the bundled
+    vehicles) get one piece for both sides, the origin fit over the whole range.
+    """
+    gen, mot = gen.copy(), mot.copy()
+    t_lo, t_hi = t_gen[:, 0], t_mot[:, -1]
+
+    def refit_slope(c, x, y, rows):
+        xx, yy = x[rows], y[rows]
+        den = np.sum(xx * xx, axis=1)
+        c[rows, 1] = np.where(den > 0.0, np.sum(xx * (yy - c[rows, 2:3] * xx * xx), axis=1) / np.where(den > 0, den, 1), 0.0)
+
+    def bad():
+        d_lo = (mot[:, 1] - gen[:, 1]) + (mot[:, 2] - gen[:, 2]) * t_lo
+        d_hi = (mot[:, 1] - gen[:, 1]) + (mot[:, 2] - gen[:, 2]) * t_hi
+        return d_lo < -1e-9 * np.abs(mot[:, 1]), d_hi < -1e-9 * np.abs(mot[:, 1])
+
+    for _ in range(iterations):
+        lo_bad, hi_bad = bad()
+        if not (lo_bad.any() or hi_bad.any()):
+            return gen, mot
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # T_min < 0: mot too curved -> c2m <= c2g + (c1m - c1g) / |T_min|
+            r = lo_bad & (t_lo < 0.0)
+            mot[r, 2] = np.maximum(gen[r, 2] + (mot[r, 1] - gen[r, 1]) / -t_lo[r], 0.0)
+            refit_slope(mot, t_mot, p_mot, r)
+            # T_max > 0: gen too curved -> c2g <= c2m + (c1m - c1g) / T_max
+            r = hi_bad & (t_hi > 0.0)
+            gen[r, 2] = np.maximum(mot[r, 2] + (mot[r, 1] - gen[r, 1]) / t_hi[r], 0.0)
+            refit_slope(gen, t_gen, p_gen, r)
+    lo_bad, hi_bad = bad()
+    rows = lo_bad | hi_bad
+    if rows.any():
+        one = fit_quadratic_origin_nonneg(np.concatenate([t_gen, t_mot], axis=1)[rows],
+                                          np.concatenate([p_gen, p_mot], axis=1)[rows])
+        gen[rows], mot[rows] = one, one
+    return gen, mot
+
+
 def fit_max_of_two_quadratics(x: np.ndarray, y: np.ndarray, min_samples: int = 4) -> np.ndarray:
     """Per row, two convex quadratics whose MAX fits y in least squares; (2, n, 3).
 
@@ -334,8 +382,8 @@ def _machine_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[n
 
 
 FITS = ("quadratic", "two_branch")
-DEFAULT_FUEL_FIT = "two_branch"
-DEFAULT_ELECTRIC_FIT = "two_branch"
+DEFAULT_FUEL_FIT = "quadratic"  # "two_branch" is better on every case measured; see docs/CONVEX_MODEL_GAP.md
+DEFAULT_ELECTRIC_FIT = "quadratic"
 
 
 def _branch_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[np.ndarray, ...]:
@@ -354,7 +402,7 @@ def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100
                      fuel_fit: str = DEFAULT_FUEL_FIT, electric_fit: str = DEFAULT_ELECTRIC_FIT) -> ConvexModel:
     """Fit Eq. 25-26 on the vehicle's maps and freeze the battery at ``soe_ref`` (Eq. 22-23).
 
-    ``fuel_fit`` / ``electric_fit``: "two_branch" (default) or "quadratic" (the paper's); see the
+    ``fuel_fit`` / ``electric_fit``: "quadratic" (the paper's, default) or "two_branch"; see the
     module docstring. ``a0..b2`` are the paper's single quadratics whatever the choice.
     """
     if not (isinstance(soe_ref, (int, float)) and 0.0 <= soe_ref <= 1.0):
@@ -372,7 +420,9 @@ def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100
     fuel_pieces = fit_max_of_two_quadratics(t_eng, p_fuel) if fuel_fit == "two_branch" else a[None]
     if electric_fit == "two_branch":
         t_gen, p_gen, t_mot, p_mot = _branch_samples(vehicle, w, int(n_torques))
-        electric_pieces = np.stack([fit_quadratic_origin_nonneg(t_gen, p_gen), fit_quadratic_origin_nonneg(t_mot, p_mot)])
+        gen, mot = _uncross(fit_quadratic_origin_nonneg(t_gen, p_gen), fit_quadratic_origin_nonneg(t_mot, p_mot),
+                            t_gen, p_gen, t_mot, p_mot)
+        electric_pieces = np.stack([gen, mot])
     else:
         electric_pieces = b[None]
     bat = vehicle.battery

@@ -16,6 +16,8 @@ class InputFileError(UserError):
     def __init__(self, path: object, reason: str, field: str | None = None) -> None:
         self.path = str(path)
         self.field = field
+        # one line on stderr whatever the file holds (a quoted CSV cell may contain a newline)
+        reason = reason.replace("\r", "\\r").replace("\n", "\\n")
         self.reason = reason
         where = f"{self.path}: {field}" if field else self.path
         super().__init__(f"{where}: {reason}")

@@ -136,15 +136,17 @@ def run_closed_loop(cycle="nedc", vehicle=None, bag_path: str | os.PathLike | No
         if bag is not None:
             try:
                 bag.close()
-            except OSError:
+            except (OSError, UserError):
                 pass  # the error that got us here matters more
         raise
     if bag is not None:
         try:
             bag.close()
-        except OSError as exc:  # disk full while closing: the summary is kept, the error reported
+        except (OSError, UserError) as exc:  # disk full while closing: the summary is kept, the error reported
+            from hev_sim_node.recorder import write_error_reason
+
             result.recording_error = result.recording_error or (
-                f"cannot finish the bag {bag.path}: {exc.strerror or exc}; it is readable up to its last "
+                f"cannot finish the bag {bag.path}: {write_error_reason(exc)}; it is readable up to its last "
                 "complete chunk")
     return result
 
@@ -156,7 +158,7 @@ def _finish_recording(bag: BagWriter | None, recorder, result: LoopResult) -> No
     if recorder is not None and recorder.error is None:
         try:
             bag.add_metadata(SUMMARY_METADATA, {"json": json.dumps(result.to_dict(), default=str)})
-        except OSError as exc:
+        except (OSError, UserError) as exc:
             recorder.fail(exc)
     if recorder is not None and recorder.error is not None:
         result.recording_error = recorder.error

@@ -14,7 +14,8 @@ Parameters (declared with descriptors; ``config/ems.yaml``): ``vehicle`` (read-o
 or YAML path), ``strategy`` (adaptive | fixed | plan), ``diagnostics_period_steps`` and every entry
 of ``OnlineEms.PARAMETERS``. A change at run time is validated (ranges, ``validate_params``) and
 rejected with the reason, else applied with the core's ``set_params`` (a new strategy: a new
-core, continuing from the last SoE seen).
+core, continuing from the last SoE seen). An integer given to a floating-point parameter
+(``-p time_constant_s:=60``, ``ros2 param set /hev_ems s_fixed 2``) is taken as that number.
 
 Run alone: ``hev-ems-node --ros-args --params-file config/ems.yaml`` or ``ros2 run hev_ems_ros
 ems_node``.
@@ -55,6 +56,34 @@ NODE_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
 }
 
 
+def int_to_double_overrides(node: Node, spec: Mapping[str, tuple]) -> None:
+    """Before declaring ``spec``: integer overrides of floating-point parameters become doubles
+    (rclpy would reject ``-p time_constant_s:=60`` as a type mismatch)."""
+    overrides = getattr(node, "_parameter_overrides", None)
+    if not isinstance(overrides, dict):
+        return
+    for name, entry in spec.items():
+        p = overrides.get(name)
+        if p is not None and isinstance(entry[0], float) and p.type_ == Parameter.Type.INTEGER:
+            overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(p.value))
+
+
+def int_to_double_on_set(node: Node):
+    """A pre-set parameters callback: an integer for a declared floating-point parameter becomes a
+    double (``ros2 param set NODE s_fixed 2``)."""
+
+    def callback(params: list[Parameter]) -> list[Parameter]:
+        out = []
+        for p in params:
+            if (p.type_ == Parameter.Type.INTEGER and node.has_parameter(p.name)
+                    and node.get_parameter(p.name).type_ == Parameter.Type.DOUBLE):
+                p = Parameter(p.name, Parameter.Type.DOUBLE, float(p.value))
+            out.append(p)
+        return out
+
+    return callback
+
+
 class EmsNode(Node):
     """The EMS node. ``vehicle``: a Vehicle (in-process) or None (loaded from the ``vehicle``
     parameter). ``core_factory``: a class with OnlineEms's interface (tests inject one).
@@ -73,6 +102,7 @@ class EmsNode(Node):
         self._factory = core_factory or import_core(self.get_parameter("core_class").value)
         core_spec: Mapping[str, tuple] = getattr(self._factory, "PARAMETERS", {})
         self._core_names = tuple(core_spec)
+        int_to_double_overrides(self, {**NODE_PARAMETERS, **core_spec})
         self._node_values = declare_all(self, NODE_PARAMETERS)
         self._core_values = declare_all(self, {k: tuple(v) for k, v in core_spec.items()})
         if vehicle is None:
@@ -85,6 +115,7 @@ class EmsNode(Node):
         if problems:
             raise ValueError("EMS parameters: " + "; ".join(problems))
         self.core = self._build(self._node_values["strategy"], self._core_values)
+        self.add_pre_set_parameters_callback(int_to_double_on_set(self))
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         self._pub = self.create_publisher(self._msg("TorqueSplit"), ros_env.TOPIC_TORQUE_SPLIT,

@@ -139,6 +139,9 @@ class SimNode(Node):
                  parameter_overrides: list[Parameter] | None = None, cli_args: list[str] | None = None,
                  node_name: str = NODE_NAME) -> None:
         super().__init__(node_name, context=context, parameter_overrides=parameter_overrides, cli_args=cli_args)
+        from hev_ems_ros.node import int_to_double_overrides
+
+        int_to_double_overrides(self, SIM_PARAMETERS)  # -p reply_timeout_s:=1 is 1.0
         try:
             self.p = declare_all(self, SIM_PARAMETERS)
         except ParameterException as exc:  # out of range or wrong type: rclpy names the parameter
@@ -502,10 +505,13 @@ def main(argv: list[str] | None = None) -> int:
             from .recorder import Recorder
 
             bag = BagWriter(node.p["record"])
-            bag.write_run_info(vehicle_files(node.vehicle), Path(node.cycle.source).read_bytes(),
-                               json.loads(node.p["ems_params_json"] or "{}"), cycle_name=node.cycle.name,
-                               vehicle_name=node.vehicle.name,
-                               extra={"soe0": node.p["initial_soe"], "steps": node.n_steps})
+            try:
+                bag.write_run_info(vehicle_files(node.vehicle), Path(node.cycle.source).read_bytes(),
+                                   json.loads(node.p["ems_params_json"] or "{}"), cycle_name=node.cycle.name,
+                                   vehicle_name=node.vehicle.name,
+                                   extra={"soe0": node.p["initial_soe"], "steps": node.n_steps})
+            except OSError as exc:  # e.g. disk full: before the run starts
+                raise UserError(f"cannot write bag {bag.path}: {exc.strerror or exc}") from None
             recorder = Recorder(bag, context=node.context)
             executor.add_node(recorder)
         summary = node.run(executor)
@@ -518,7 +524,7 @@ def main(argv: list[str] | None = None) -> int:
             if recorder.error is None:
                 try:
                     bag.add_metadata("hev_ems.summary", {"json": json.dumps(summary.to_dict())})
-                except OSError as exc:
+                except (OSError, UserError) as exc:
                     recorder.fail(exc)
             if recorder.error is not None:
                 print(f"hev-sim-node: error: {recorder.error}", file=sys.stderr)
@@ -532,8 +538,11 @@ def main(argv: list[str] | None = None) -> int:
         if bag is not None:
             try:
                 bag.close()
-            except OSError as exc:  # e.g. disk full: the summary above is already out
-                print(f"hev-sim-node: error: cannot finish the bag {bag.path}: {exc.strerror or exc}", file=sys.stderr)
+            except (OSError, UserError) as exc:  # e.g. disk full: the summary above is already out
+                from .recorder import write_error_reason
+
+                print(f"hev-sim-node: error: cannot finish the bag {bag.path}: {write_error_reason(exc)}",
+                      file=sys.stderr)
                 code = 1
         for n in (recorder, node):
             if n is not None:

@@ -5,7 +5,8 @@ Like ``ros2 bag record``: log time = receive time on the node's clock (wall time
 node runs with ``use_sim_time``); headers carry the simulation time. Topics are ours
 (``ros_env.TOPICS``); QoS as ``ros_env`` declares them.
 
-A write that fails (disk full, I/O error) does not stop the run: the error is logged at once,
+A write that fails (disk full, I/O error: ``OSError``, or the ``UserError`` that ``BagWriter``
+turns it into) does not stop the run: the error is logged at once,
 kept in ``error`` (a sentence naming the bag, the reason and how much was recorded), and later
 messages are only counted in ``dropped``. The bag stays readable up to its last complete chunk.
 """
@@ -17,6 +18,7 @@ from rclpy.node import Node
 
 from hev_ems_ros import ros_env
 from hev_ems_ros.bag import BagWriter
+from hev_ems_ros.errors import UserError
 
 DEFAULT_TOPICS = (ros_env.TOPIC_DEMAND, ros_env.TOPIC_TORQUE_SPLIT, ros_env.TOPIC_STATE,
                   ros_env.TOPIC_DIAGNOSTICS)
@@ -30,6 +32,14 @@ def _recording_qos(topic: str):
     qos = ros_env.qos_profile(topic)
     qos.history = HistoryPolicy.KEEP_ALL
     return qos
+
+
+def write_error_reason(exc: BaseException) -> str:
+    """The OS's words for a failed write (``BagWriter`` wraps the OSError in a UserError)."""
+    os_error = exc if isinstance(exc, OSError) else exc.__context__
+    if isinstance(os_error, OSError) and os_error.strerror:
+        return os_error.strerror
+    return str(exc)
 
 
 class Recorder(Node):
@@ -56,7 +66,7 @@ class Recorder(Node):
                     return
                 try:
                     bag.write(topic, type_name, data, clock.now().nanoseconds)
-                except OSError as exc:
+                except (OSError, UserError) as exc:
                     self.dropped += 1
                     self.fail(exc)
                     return
@@ -64,14 +74,14 @@ class Recorder(Node):
 
             self._subs.append(self.create_subscription(cls, topic, callback, _recording_qos(topic), raw=True))
 
-    def fail(self, exc: OSError) -> None:
+    def fail(self, exc: Exception) -> None:
         """Stop recording after a write error (logged once, kept in ``error``)."""
         if self.error is not None:
             return
         states = self.counts.get(ros_env.TOPIC_STATE)
         where = f" after {states} states" if states is not None else ""
         self.error = (f"recording to {self.bag.path} failed{where} "
-                      f"({sum(self.counts.values())} messages): {exc.strerror or exc}; the run went on "
+                      f"({sum(self.counts.values())} messages): {write_error_reason(exc)}; the run went on "
                       "unrecorded, the bag is readable up to its last complete chunk")
         self.get_logger().error(self.error.replace("went on", "goes on"))
 

@@ -28,7 +28,7 @@ def insight():
         pytest.skip("shared Insight data not present")
     vehicle = load_vehicle(INSIGHT)
     demand = compute_demand(load_cycle("nedc"), vehicle)
-    return vehicle, demand, fit_convex_model(vehicle)
+    return vehicle, demand, fit_convex_model(vehicle, fuel_fit="two_branch", electric_fit="two_branch")
 
 
 def simple_onoff(demand, threshold_w: float = 3000.0) -> np.ndarray:
@@ -117,7 +117,8 @@ def test_soe_window_makes_s_out_jump(insight):
     assert res.info["status"] == "optimal"
     assert res.info["soe_max_model"] <= hi + 1e-7
     assert res.info["soe_max_model"] > hi - 1e-4  # the window binds ...
-    assert res.info["s_out_max"] - res.info["s_out_min"] > 0.05  # ... and the costate jumps there
+    # ... and the costate jumps there (measured 0.032 two-branch model, > 0.05 the paper's; flat to 1e-9 elsewhere)
+    assert res.info["s_out_max"] - res.info["s_out_min"] > 0.01
     assert res.info["slack_machine_w_loose_steps"] == [] and res.info["slack_battery_w_loose_steps"] == []
 
 
@@ -199,13 +200,16 @@ def test_default_vehicle_wltc():
 
 
 @pytest.mark.skipif(not HAVE_PMP, reason="hev_ems_ros.strategies.pmp not written yet")
+@pytest.mark.parametrize("fit", ["two_branch", "quadratic"])
 @pytest.mark.parametrize("onoff", [False, True])
-def test_s_out_equals_pmp_equivalence_factor(insight, onoff):
+def test_s_out_equals_pmp_equivalence_factor(insight, onoff, fit):
     """The paper's optimality check: the convex dual equals PMP's s for PMP's own on/off. PMP with
-    battery losses uses the same Hamiltonian price (J fuel per J of OCV i) as s_out."""
+    battery losses uses the same Hamiltonian price (J fuel per J of OCV i) as s_out. For the piecewise
+    (two-branch) model as for the paper's single quadratics."""
     from hev_ems_ros.strategies.pmp import solve_pmp
 
-    vehicle, demand, model = insight
+    vehicle, demand, _ = insight
+    model = fit_convex_model(vehicle, fuel_fit=fit, electric_fit=fit)
     pmp = solve_pmp(vehicle, demand, 0.5, onoff, model, battery_losses=True)
     res = solve_convex(vehicle, demand, 0.5, pmp.controls.engine_on if onoff else None, model)
     check = compare_equivalence_factor(res.info["per_step"]["s_out"], pmp.info["equivalence_factor"], rel_tol=0.01)
@@ -214,3 +218,9 @@ def test_s_out_equals_pmp_equivalence_factor(insight, onoff):
     fuel_cvx = evaluate(vehicle, demand, res.controls, 0.5)[0].fuel_g
     fuel_pmp = evaluate(vehicle, demand, pmp.controls, 0.5)[0].fuel_g
     assert fuel_cvx == pytest.approx(fuel_pmp, rel=0.01)
+    # both optimal on the model: PMP's controls cost (fitted fuel) what the convex optimum costs
+    data = step_data(vehicle, demand, pmp.controls.engine_on if onoff else np.ones(demand.steps, bool), model)
+    ti = np.where(data.drives, pmp.controls.engine_torque_nm, 0.0)
+    model_fuel_pmp = float(np.sum(data.fuel_power_w(ti) * demand.dt_s)) / model.fuel_lhv_j_per_g
+    assert res.info["objective_fuel_g"] <= model_fuel_pmp * (1 + 1e-6)
+    assert model_fuel_pmp == pytest.approx(res.info["objective_fuel_g"], rel=2e-4)

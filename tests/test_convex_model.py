@@ -10,7 +10,8 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from hev_ems_ros.cli import main
-from hev_ems_ros.convex_model import fit_convex_model, fit_quadratic_nonneg, fit_report, speed_grid
+from hev_ems_ros.convex_model import (fit_convex_model, fit_max_of_two_quadratics, fit_quadratic_nonneg,
+                                      fit_quadratic_origin_nonneg, fit_report, speed_grid)
 from hev_ems_ros.errors import UserError
 from hev_ems_ros.vehicle import load_vehicle
 from hev_ems_ros.vehicle.maps import Curve, Grid
@@ -159,7 +160,7 @@ def test_speed_grid_and_held_coefficients():
 
 @needs_insight
 def test_coefficients_interpolate_linearly_in_speed():
-    m = fit_convex_model(load_vehicle(INSIGHT))
+    m = fit_convex_model(load_vehicle(INSIGHT), fuel_fit="quadratic", electric_fit="quadratic")
     i = 40
     w0, w1 = m.speeds_radps[i], m.speeds_radps[i + 1]
     for frac in (0.0, 0.25, 0.5, 0.9):
@@ -179,7 +180,7 @@ def test_coefficients_interpolate_linearly_in_speed():
 @needs_insight
 def test_insight_fit_errors():
     v = load_vehicle(INSIGHT)
-    m = fit_convex_model(v)
+    m = fit_convex_model(v, fuel_fit="quadratic", electric_fit="quadratic")
     assert np.all(m.a2 >= 0.0) and np.all(m.b2 >= 0.0)
     r = fit_report(m, v)
     # measured: fuel 6.9 % / 1423 W RMS, electric 7.3 % / 99 W RMS
@@ -217,8 +218,120 @@ def test_default_vehicle_fit_errors():
     assert r.fuel_max_rel_err_overall < 0.10 and r.elec_max_rel_err_overall < 0.10
 
 
+@needs_insight
+def test_insight_two_branch_fit_errors():
+    """The default (two-branch) model: the fuel error halves (full-load knee); the electric max error
+    grows a little (the motoring branch through the origin misses the concave start of the map), while
+    the decisions improve (docs/CONVEX_MODEL_GAP.md): the paper's metric is not the decision error."""
+    v = load_vehicle(INSIGHT)
+    r = fit_report(fit_convex_model(v, fuel_fit="two_branch", electric_fit="two_branch"), v)
+    r_paper = fit_report(fit_convex_model(v, fuel_fit="quadratic", electric_fit="quadratic"), v)
+    # measured: fuel 4.8 % / 752 W RMS (paper's 6.9 % / 1423 W), electric 10.0 % / 118 W (7.3 % / 99 W)
+    assert r.fuel_max_rel_err_overall < 0.8 * r_paper.fuel_max_rel_err_overall
+    assert r.fuel_rms_w_overall < 0.6 * r_paper.fuel_rms_w_overall
+    assert r.elec_max_rel_err_overall < 0.12 and r.elec_rms_w_overall < 200.0
+
+
+class TwoBranchLoss:
+    """P_e - P_mech exactly two-branch in T (kink at 0): motoring P_e = (1.12 w) T + (0.2 + 1e-4 w) T^2,
+    generating P_e = (0.9 w) T + (0.2 + 1e-4 w) T^2 (coefficients linear in the machine speed w; the
+    same curvature, so the max of the two is the map on both sides at every speed)."""
+
+    def __call__(self, w, t):
+        w, t = np.asarray(w, float), np.asarray(t, float)
+        return np.where(t > 0.0, 0.12 * w * t, -0.1 * w * t) + (0.2 + 1e-4 * w) * t * t
+
+
+@dataclass(frozen=True)
+class KneeFuel:
+    """Fuel power = max(q1, q2), q2 = q1 + 80 (T - 60) (a full-load knee at 60 N m at every speed)."""
+
+    def __call__(self, w, t):
+        c0, c1, c2 = QuadraticFuel().coefs(np.asarray(w, float))
+        q1 = c0 + c1 * t + c2 * t * t
+        return np.maximum(q1, q1 + 80.0 * (t - 60.0)) / H_F
+
+
+def test_two_branch_fit_reproduces_an_exactly_two_branch_map():
+    v = make_vehicle(KneeFuel(), loss_map=TwoBranchLoss())
+    # a constant engine torque limit of 100 N m and 51 samples: the knee (60 N m) is a sample
+    v = Vehicle(v.name, v.source, v.body, v.transmission,
+                Engine(fuel_map=v.engine.fuel_map, max_torque=Curve(np.array([0.0, 700.0]), np.array([100.0, 100.0])),
+                       idle_speed_radps=IDLE, max_speed_radps=W_ENG_MAX, fuel_lhv_j_per_g=H_F,
+                       fuel_density_g_per_l=745.0),
+                v.machine, v.battery, v.accessory_power_w, v.name)
+    m = fit_convex_model(v, n_speeds=40, n_torques=51, fuel_fit="two_branch", electric_fit="two_branch")
+    assert m.fuel_fit == "two_branch" and m.electric_fit == "two_branch"
+    wm = np.minimum(K_EM * m.speeds_radps, W_MACH_MAX)
+    gen, mot = m.electric_pieces
+    np.testing.assert_allclose(gen[:, 0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(mot[:, 0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(gen[:, 1], 0.9 * wm, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(gen[:, 2], 0.2 + 1e-4 * wm, rtol=1e-9)
+    np.testing.assert_allclose(mot[:, 1], 1.12 * wm, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(mot[:, 2], 0.2 + 1e-4 * wm, rtol=1e-9)
+    rep = fit_report(m, v)
+    assert rep.elec_max_rel_err_overall < 1e-9 and rep.fuel_max_rel_err_overall < 1e-9
+    # the paper's single quadratics cannot: a visible error on both maps
+    rep_paper = fit_report(fit_convex_model(v, n_speeds=40, n_torques=51, fuel_fit="quadratic",
+                                            electric_fit="quadratic"), v)
+    assert rep_paper.elec_max_rel_err_overall > 0.01 and rep_paper.fuel_max_rel_err_overall > 0.005
+
+
+def test_max_of_two_quadratics_never_worse_than_one():
+    rng = np.random.default_rng(5)
+    x = np.sort(rng.uniform(0.0, 100.0, size=(15, 40)), axis=1)
+    y = 2000.0 + 50.0 * x + np.where(x > 70.0, 30.0 * (x - 70.0) ** 1.5, 0.0) + rng.normal(0.0, 20.0, x.shape)
+    two = fit_max_of_two_quadratics(x, y)
+    one = fit_quadratic_nonneg(x, y)
+    assert np.all(two[:, :, 2] >= 0.0)
+    f2 = np.maximum(*(two[p, :, 0:1] + x * (two[p, :, 1:2] + two[p, :, 2:3] * x) for p in range(2)))
+    f1 = one[:, 0:1] + x * (one[:, 1:2] + one[:, 2:3] * x)
+    e2, e1 = np.sum((f2 - y) ** 2, axis=1), np.sum((f1 - y) ** 2, axis=1)
+    assert np.all(e2 <= e1 * (1 + 1e-12)) and np.median(e2) < 0.5 * np.median(e1)
+    # through the origin, c2 >= 0 (a concave row gives the best line)
+    c = fit_quadratic_origin_nonneg(np.array([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]), np.array([[3.0, 8.0, 15.0],
+                                                                                            [2.0, 3.0, 3.0]]))
+    np.testing.assert_allclose(c[0], [0.0, 2.0, 1.0], atol=1e-12)
+    assert c[1, 0] == 0.0 and c[1, 2] == 0.0 and c[1, 1] == pytest.approx(np.dot([1, 2, 3], [2, 3, 3]) / 14.0)
+
+
+def _bundled():
+    out = [load_vehicle()]
+    if INSIGHT.is_file():
+        out.append(load_vehicle(INSIGHT))
+    return out
+
+
+def test_two_branch_electric_pieces_are_convex_and_do_not_cross_wrongly():
+    """max(q_gen, q_mot) is q_gen on [T_min, 0] and q_mot on [0, T_max] at every node (no wrong crossing),
+    both through the origin, the slope increasing at the kink (convex)."""
+    for v in _bundled():
+        m = fit_convex_model(v, fuel_fit="two_branch", electric_fit="two_branch")
+        gen, mot = m.electric_pieces
+        assert np.all(gen[:, 0] == 0.0) and np.all(mot[:, 0] == 0.0)
+        assert np.all(gen[:, 2] >= 0.0) and np.all(mot[:, 2] >= 0.0)
+        assert np.all(gen[:, 1] <= mot[:, 1] + 1e-9)
+        for i in range(m.speeds_radps.size):
+            t_gen = np.linspace(m.machine_torque_min_nm[i], 0.0, 200)
+            t_mot = np.linspace(0.0, m.machine_torque_max_nm[i], 200)
+            q = lambda c, t: c[0] + t * (c[1] + c[2] * t)
+            assert np.all(q(gen[i], t_gen) >= q(mot[i], t_gen) - 1e-6)
+            assert np.all(q(mot[i], t_mot) >= q(gen[i], t_mot) - 1e-6)
+        # the paper's variant: one piece each, equal to a and b
+        p = fit_convex_model(v, fuel_fit="quadratic", electric_fit="quadratic")
+        assert p.single_quadratic and p.fuel_pieces.shape == (1, p.a0.size, 3)
+        np.testing.assert_array_equal(p.electric_pieces[0], np.stack([p.b0, p.b1, p.b2], axis=1))
+        np.testing.assert_array_equal(p.fuel_pieces[0], np.stack([p.a0, p.a1, p.a2], axis=1))
+        # a0..b2 are the paper's fits whatever the variant
+        np.testing.assert_array_equal(m.b1, p.b1)
+        np.testing.assert_array_equal(m.a2, p.a2)
+
+
 def test_bad_parameters_raise_user_error():
     v = exact_vehicle()
+    with pytest.raises(UserError, match="electric_fit"):
+        fit_convex_model(v, electric_fit="cubic")
     with pytest.raises(UserError):
         fit_convex_model(v, soe_ref=1.5)
     with pytest.raises(UserError):

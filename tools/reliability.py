@@ -5,6 +5,7 @@ Usage (from the repository root)::
 
     .venv/bin/python tools/reliability.py                 # run all cases, write docs/RELIABILITY.md
     .venv/bin/python tools/reliability.py --json          # also print the outcomes as JSON
+    .venv/bin/python tools/reliability.py --examples 2000 --out /tmp/R.md   # a long fuzzing hunt
     .venv/bin/python tools/reliability.py --out /tmp/R.md -- -k bag   # extra pytest arguments after --
 
 Exit status: 0 when no case failed, 1 when one did (the report is written either way), 2 when
@@ -25,8 +26,11 @@ across tests/, which has no ``__init__.py``) and mark it::
     def test_ems_killed(...):
         ...
 
-- ``case`` groups rows (existing groups: "Input files", "Plant", "Recordings"; new ones may be
-  added, e.g. "ROS graph", "Parameters", "Long runs"); rows keep the order in which pytest runs them.
+- ``case`` groups rows (existing groups: "Input files", "Plant", "Recordings"; "ROS graph",
+  "Parameters", "Long runs" are placed next; any other name follows). Rows within a group keep
+  the order in which pytest runs them.
+- Hypothesis rows: size them with ``int(os.environ.get("HEV_EMS_FUZZ_EXAMPLES", "<default>"))``
+  so that ``--examples N`` scales every row for a long hunt.
 - ``fault`` says what is injected, ``expected`` the handling that the test asserts: write it so a
   reader can tell what "passed" means. The test must be able to fail when the handling is wrong.
 - Parametrised cases: put the marker on each ``pytest.param(..., marks=pytest.mark.fault(...))``
@@ -55,14 +59,19 @@ SUITE = "tests/faults"
 REPORT_ENV = "HEV_EMS_FAULT_REPORT"
 DEFAULT_OUT = REPO / "docs" / "RELIABILITY.md"
 OUTCOME_ORDER = ("passed", "failed", "skipped", "xfailed")
+# Groups shown first, in this order; any other group follows in the order pytest ran it.
+CASE_ORDER = ("Input files", "Plant", "Recordings", "ROS graph", "Parameters", "Long runs")
+FUZZ_ENV = "HEV_EMS_FUZZ_EXAMPLES"
 
 
-def run_suite(pytest_args: list[str]) -> tuple[dict | None, int, str, float]:
+def run_suite(pytest_args: list[str], examples: int | None = None) -> tuple[dict | None, int, str, float]:
     """Run the suite; (report or None, pytest exit status, its output, wall seconds)."""
     with tempfile.TemporaryDirectory(prefix="hev-ems-faults-") as tmp:
         report_path = Path(tmp) / "report.json"
         env = dict(os.environ)
         env[REPORT_ENV] = str(report_path)
+        if examples is not None:
+            env[FUZZ_ENV] = str(examples)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH", "")) if p)
         cmd = [sys.executable, "-m", "pytest", SUITE, "-q", "-p", "no:cacheprovider", *pytest_args]
         start = time.monotonic()
@@ -124,9 +133,12 @@ def _commit() -> str:
     return head
 
 
-def render(report: dict, command: str, wall_s: float, when: dt.datetime) -> str:
+def render(report: dict, command: str, wall_s: float, when: dt.datetime, examples: int | None = None) -> str:
     tests = report["tests"]
     commit = _commit()
+    fuzz = (f"{examples} generated inputs per hypothesis row ({FUZZ_ENV}={examples})" if examples is not None
+            else "hypothesis rows at their default size (120 inputs per file-fuzzing row, 60 per plant "
+            f"and recording row; `--examples N` or {FUZZ_ENV}=N for a longer hunt)")
     lines = [
         "# Reliability: faults and bad input",
         "",
@@ -138,16 +150,19 @@ def render(report: dict, command: str, wall_s: float, when: dt.datetime) -> str:
         "",
         f"- Generated: {when:%Y-%m-%d %H:%M} UTC" + (f", commit `{commit}` (plus the work tree)" if commit else ""),
         f"- Command: `{command}`, which runs `pytest {SUITE}` ({wall_s:.1f} s)",
-        f"- Environment: {_versions()}",
+        f"- Environment: {_versions()}; {fuzz}",
         f"- **Summary: {summary_line(tests)}** ({len(tests)} cases)",
         "",
-        "| case | injected fault | expected handling | outcome | test |",
-        "|---|---|---|---|---|",
     ]
     groups: dict[str, list[dict]] = {}
     for t in tests:
         groups.setdefault(t.get("case") or "(no case)", []).append(t)
-    for case, rows in groups.items():
+    order = [c for c in CASE_ORDER if c in groups] + [c for c in groups if c not in CASE_ORDER]
+    lines += ["| case | cases | outcome |", "|---|---|---|"]
+    lines += [f"| {_cell(c)} | {len(groups[c])} | {summary_line(groups[c])} |" for c in order]
+    lines += ["", "| case | injected fault | expected handling | outcome | test |", "|---|---|---|---|---|"]
+    for case in order:
+        rows = groups[case]
         for t in rows:
             lines.append(f"| {_cell(case)} | {_cell(t.get('fault', ''))} | {_cell(t.get('expected', ''))} | "
                          f"{_outcome_cell(t)} | {_test_cell(t['nodeid'])} |")
@@ -175,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         "fault case with its expected handling and outcome. Extra pytest arguments go after '--'.")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, metavar="MD",
                         help=f"report to write (default {DEFAULT_OUT.relative_to(REPO)})")
+    parser.add_argument("--examples", type=int, default=None, metavar="N",
+                        help=f"inputs per hypothesis row (sets {FUZZ_ENV}; default: each row's own, sized for CI)")
     parser.add_argument("--json", action="store_true",
                         help="also print the outcomes as JSON {summary: {passed, failed, ...}, tests: [...]}")
     args = parser.parse_args(argv)
@@ -182,13 +199,15 @@ def main(argv: list[str] | None = None) -> int:
     command = " ".join(["python tools/reliability.py", *(shlex.quote(a) for a in argv),
                         *(["--", *map(shlex.quote, extra)] if extra else [])])
     when = dt.datetime.now(dt.timezone.utc)
-    report, status, output, wall = run_suite(extra)
+    if args.examples is not None and args.examples < 1:
+        parser.error("--examples must be >= 1")
+    report, status, output, wall = run_suite(extra, args.examples)
     if report is None or not report.get("tests"):
         sys.stderr.write(output)
         print(f"reliability: pytest {SUITE} produced no report (exit {status}); {args.out} left unchanged",
               file=sys.stderr)
         return 2
-    text = render(report, command, wall, when)
+    text = render(report, command, wall, when, args.examples)
     try:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text, encoding="utf-8")

@@ -59,7 +59,8 @@ def default_bag_path(cycle_name: str) -> Path:
     return Path("bags") / f"{cycle_name}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
 
 
-def print_run(loop: dict, out=sys.stdout) -> None:
+def print_run(loop: dict, out=None) -> None:
+    out = out or sys.stdout  # at call time (not the sys.stdout of import time)
     s = loop["summary"]
     d = loop["decision"]
     p50, p99 = d.get("p50_us"), d.get("p99_us")
@@ -82,7 +83,8 @@ def _us(v) -> str:
     return f"{v:.0f} us" if isinstance(v, (int, float)) else "-"
 
 
-def print_check(data: dict, out=sys.stdout) -> None:
+def print_check(data: dict, out=None) -> None:
+    out = out or sys.stdout
     if data.get("offline_error"):
         print(f"check: {data['cycle']}: no offline reference ({data['offline_error']}); EMS fuel not corrected",
               file=out)

@@ -857,10 +857,11 @@ def _switch(st: PmpSteps, sm: _SoeModel, r1, r2, target: float, time_s: np.ndarr
 def solve_equivalence_factor(st: PmpSteps, sm: _SoeModel, target: float, time_s, dt_s, s_hint: float | None = None):
     """s* on the final SoE (checked bracket), with the switching time at a jump.
 
-    Safeguarded regula falsi (Illinois) while SoE_N(s) behaves continuously (it halves the bracket at
-    least every two steps), plain bisection from the first step that does not: a jump (on/off) is then
-    bracketed to S_REL_TOL as before. ``s_hint`` (e.g. the s* of a previous pass) narrows the first
-    bracket to +-5 % around it (still checked and widened). Returns (EquivalenceFactor, (engine_on,
+    Plain bisection (the paper's dichotomy). With ``s_hint`` (the s* of a previous pass, e.g. the
+    plant-window pass of ``solve_pmp``): the first bracket is +-5 % around it (still checked and
+    widened) and the search is a safeguarded regula falsi (Illinois) while SoE_N(s) behaves
+    continuously (the bracket halves at least every two steps), bisection from the first step that
+    does not, so a jump (on/off) is still bracketed to S_REL_TOL. Returns (EquivalenceFactor, (engine_on,
     T_i, T_e, T_brake)).
     """
     start = (1.0, 4.0) if s_hint is None or not (0.0 < s_hint < S_MAX) else (0.95 * s_hint, 1.05 * s_hint)
@@ -871,7 +872,7 @@ def solve_equivalence_factor(st: PmpSteps, sm: _SoeModel, target: float, time_s,
         s_star = s_lo
     elif abs(f_hi - target) <= SOE_TOL:
         s_star = s_hi
-    regula, g_lo, g_hi, side, width_2 = True, f_lo - target, f_hi - target, 0, [math.inf, math.inf]
+    regula, g_lo, g_hi, side, width_2 = s_hint is not None, f_lo - target, f_hi - target, 0, [math.inf, math.inf]
     while s_star is None:
         mid = 0.5 * (s_lo + s_hi)
         if not (s_lo < mid < s_hi) or s_hi - s_lo <= S_REL_TOL * s_hi:

@@ -35,6 +35,9 @@ FORMAT = "hev-ems/vehicle-1"
 DATA_DIR = Path(__file__).parent / "data"
 DEFAULT_VEHICLE = "default"
 ETA_FLOOR = 0.5
+# No number in a vehicle file (SI or rpm, W, V, ohm, g/s) comes near this; beyond it the demand and
+# the plant overflow to inf/NaN (e.g. mass x acceleration, torque x speed).
+MAX_MAGNITUDE = 1e9
 
 Tables = dict[str, np.ndarray]
 
@@ -86,6 +89,9 @@ def parse_table(text: str, path: Path | str, columns: tuple[str, ...], optional:
                 raise InputFileError(path, f"not a number: {cell!r}", field=f"row {r}, column {c}") from None
             if not math.isfinite(value):
                 raise InputFileError(path, f"{cell!r} is not a finite number", field=f"row {r}, column {c}")
+            if abs(value) > MAX_MAGNITUDE:
+                raise InputFileError(path, f"{cell!r} is implausibly large (|value| > {MAX_MAGNITUDE:g})",
+                                     field=f"row {r}, column {c}")
             out[c][r - 2] = value
     return out
 
@@ -131,6 +137,9 @@ class _Section:
         value = _finite_float(raw)
         if value is None:
             raise InputFileError(self.path, f"{_short(raw)} is not a finite number", field=self._field(key))
+        if abs(value) > MAX_MAGNITUDE:
+            raise InputFileError(self.path, f"{_short(raw)} is implausibly large (|value| > {MAX_MAGNITUDE:g})",
+                                 field=self._field(key))
         if positive and value <= 0:
             raise InputFileError(self.path, f"must be > 0, got {raw}", field=self._field(key))
         if non_negative and value < 0:
@@ -148,6 +157,9 @@ class _Section:
         out = []
         for v in raw:
             value = None if isinstance(v, bool) or not isinstance(v, (int, float)) else _finite_float(v)
+            if value is not None and abs(value) > MAX_MAGNITUDE:
+                raise InputFileError(self.path, f"implausibly large: {_short(v)} (|value| > {MAX_MAGNITUDE:g})",
+                                     field=self._field(key))
             if value is None:
                 raise InputFileError(self.path, f"not a finite number: {_short(v)}", field=self._field(key))
             out.append(value)
@@ -162,6 +174,29 @@ class _Section:
 
 # ---------------------------------------------------------------------------------------------
 # tables -> maps
+
+
+def _parametric(build, sec: _Section, yaml_path: Path, section: str) -> dict:
+    """Tables of a parametric component; parameters that make them overflow or non-finite are an
+    InputFileError naming ``<section>.model`` (the model checks its parameters one by one, this
+    catches combinations)."""
+    try:
+        built = build(sec.data, str(yaml_path))
+    except ArithmeticError as exc:  # ZeroDivisionError, OverflowError in scalar maths
+        raise InputFileError(yaml_path, f"the parameters give no valid tables ({exc})", field=f"{section}.model") \
+            from None
+
+    def arrays(obj):
+        if isinstance(obj, np.ndarray):
+            yield obj
+        elif isinstance(obj, Mapping):
+            for v in obj.values():
+                yield from arrays(v)
+
+    for a in arrays(built):
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise InputFileError(yaml_path, "the parameters give non-finite table values", field=f"{section}.model")
+    return built
 
 
 def _grid(t: Tables, xkey: str, ykey: str, zkey: str, path: Path | str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -206,7 +241,7 @@ def _engine(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Engine
     if sec.has("model"):
         from . import parametric
 
-        built = parametric.engine_tables(sec.data, str(yaml_path))
+        built = _parametric(parametric.engine_tables, sec, yaml_path, "engine")
         fuel, lim = built["fuel_map"], built["torque_limits"]
         fuel_src = lim_src = f"{yaml_path} (engine.model: {sec.data['model']})"
     else:
@@ -241,7 +276,7 @@ def _machine(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Elect
     if sec.has("model"):
         from . import parametric
 
-        built = parametric.machine_tables(sec.data, str(yaml_path))
+        built = _parametric(parametric.machine_tables, sec, yaml_path, "electric_machine")
         eff, lim = built.get("efficiency_map"), built["torque_limits"]
         loss = built.get("loss_map")
         map_src = lim_src = f"{yaml_path} (electric_machine.model: {sec.data['model']})"
@@ -308,7 +343,7 @@ def _battery(sec: _Section, yaml_path: Path, tables: dict[str, Tables]) -> Batte
     if sec.has("model"):
         from . import parametric
 
-        built = parametric.battery_tables(sec.data, str(yaml_path))
+        built = _parametric(parametric.battery_tables, sec, yaml_path, "battery")
         t, src = built["table"], f"{yaml_path} (battery.model: {sec.data['model']})"
     else:
         src = sec.file("table")

@@ -42,6 +42,9 @@ LOADER_KEYS: dict[str, frozenset[str]] = {
 _REQUIRED = object()
 
 
+MAX_MAGNITUDE = 1e9  # no parameter of a road vehicle comes near; beyond it products overflow
+
+
 @dataclass(frozen=True)
 class Param:
     """One model parameter: its default (``_REQUIRED`` if none), bounds and kind."""
@@ -95,10 +98,14 @@ class _Reader:
             values = [self._number(v) for v in raw]
             if any(v is None for v in values):
                 raise self.error(key, f"must be a list of {spec.length} finite numbers, got {raw!r}")
+            if any(abs(v) > MAX_MAGNITUDE for v in values):
+                raise self.error(key, f"implausibly large value in {raw!r} (|value| > {MAX_MAGNITUDE:g})")
             return tuple(values)
         value = self._number(raw)
         if value is None:
             raise self.error(key, f"must be a finite number, got {raw!r}")
+        if abs(value) > MAX_MAGNITUDE:
+            raise self.error(key, f"implausibly large: {raw!r} (|value| > {MAX_MAGNITUDE:g})")
         if spec.integer:
             if value != int(value):
                 raise self.error(key, f"must be a whole number, got {raw!r}")
@@ -238,8 +245,8 @@ ENGINE_MODELS: dict[str, Callable] = {"willans": _willans}
 # ----------------------------------------------------------------------------------------------
 
 PM_PARAMS: dict[str, Param] = {
-    "max_power_kw": Param(positive=True, high=1000.0),
-    "base_speed_rpm": Param(2500.0, positive=True),
+    "max_power_kw": Param(positive=True, low=0.01, high=1000.0),
+    "base_speed_rpm": Param(2500.0, positive=True, low=1.0),
     # Losses as fractions of the rated power P_r = T_max w_base (size-independent shape).
     "copper_loss_fraction": Param(0.05, high=1.0),  # k_c T_max^2 / P_r
     "iron_loss_fraction": Param(0.015, high=1.0),  # k_i w_base^1.5 / P_r

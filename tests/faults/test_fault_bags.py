@@ -242,6 +242,24 @@ def test_corrupt_attachment(tmp_path):
             assert rc == 2 and "corrupt" in err
 
 
+@pytest.mark.fault(case=CASE, fault="one byte flipped in the run information's vehicle_main (metadata records "
+                   "carry no checksum)",
+                   expected="run_info and `hev-ems check` give a UserError naming the bag and the missing attachment")
+def test_run_info_names_missing_vehicle(tmp_path):
+    data = good_bag("zstd")
+    where = data.index(b"vehicle/default.yaml", data.index(b"vehicle_main")) + 9
+    bad = bytearray(data)
+    bad[where] ^= 0x04
+    path = damaged(tmp_path, bytes(bad))
+    reader = BagReader(path)
+    assert not reader.corrupt_attachments
+    with pytest.raises(UserError, match=rf"{path}.*vehicle attachment .* is missing"):
+        reader.run_info()
+    if has_check_command():
+        rc, _, err = check_cli(path)
+        assert rc == 2 and "missing" in err
+
+
 WRONG_SCHEMAS = [
     ("garbage", "garbage text as the schema", "this is ### not a message definition {\n"),
     ("other-type", "another type's definition (string data)", "string data\n"),
@@ -313,7 +331,7 @@ UNWRITABLE = [
 def test_unwritable_bag_path(tmp_path, make_path, words):
     (tmp_path / "file.txt").write_text("x")
     path = make_path(tmp_path)
-    if not path.parent.exists():
+    if path.is_absolute() and not str(path).startswith(str(tmp_path)) and not path.parent.exists():
         pytest.skip(f"{path.parent} does not exist here")
     if str(path) == "/dev/full" and not path.exists():
         pytest.skip("/dev/full does not exist here")

@@ -227,6 +227,7 @@ CYCLE_CASES = [
     ("huge-gear", "gear 1e30", ["time_s,speed_kmh,gear"] + [r + ",1" for r in GOOD[1:3]] + ["2,7.2,1e30"]
      + [r + ",2" for r in GOOD[4:]], ["line 4", "gear"]),
     ("huge-speed", "speed 1e300 km/h", with_line(GOOD, 4, "2,1e300"), ["line 4", "speed_kmh"]),
+    ("newline", "a quoted header cell holding a newline", ['"time\ns",speed_kmh'] + GOOD[1:], ["time_s", "time\\ns"]),
     ("tiny-step", "time step 1e-300 s", ["time_s,speed_kmh", "0,0", "1e-300,50", "2e-300,100"], ["time_s"]),
 ]
 
@@ -506,6 +507,11 @@ VEHICLE_CASES = [
     ("ratios", "a gear ratio as text", "transmission.gear_ratios", [13.7, "x", 5.2], ["transmission.gear_ratios"]),
     ("soe", "SoE window reversed", "battery.soe_limits", [0.85, 0.25], ["battery.soe_limits"]),
     ("format", "wrong format tag", "format", "hev-ems/vehicle-0", ["format"]),
+    ("1e300", "a finite but absurd number (mass 1e300 kg: the demand would overflow)", "body.mass_kg", 1e300,
+     ["body.mass_kg", "implausibly large"]),
+    ("tiny-power", "a parametric machine of 1e-300 kW (its loss model divides by zero)",
+     "electric_machine.max_power_kw", 1e-300, ["electric_machine.max_power_kw"]),
+    ("model-dict", "a mapping as the model name", "engine.model", {"a": 1}, ["engine.model", "unknown model"]),
 ]
 
 
@@ -576,7 +582,9 @@ CSV_CASES = [
     ("dup-row", "a duplicated full-load row", "engine_insight_max_torque.csv", ("dup_row", 3), ["increasing"]),
     ("header", "a column renamed", "em_insight_torque_limits.csv", ("rename_header", 1), ["missing column"]),
     ("empty", "an empty CSV", "battery_insight_nimh6_module.csv", ("empty", 0), ["empty"]),
-    ("huge", "a 200 000-character field", "engine_insight_max_torque.csv", ("huge_field", 1), []),
+    ("huge", "a 200 000-character field", "engine_insight_max_torque.csv", ("huge_field", 1), ["not a readable CSV"]),
+    ("1e308", "a finite but absurd OCV (1e308 V: the pack energy would be inf)", "battery_insight_nimh6_module.csv",
+     ("cell", 1, "1e308"), ["row", "column", "implausibly large"]),
 ]
 
 

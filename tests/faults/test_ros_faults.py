@@ -1,0 +1,529 @@
+"""Fault cases of the ROS 2 closed loop: a silent, late or dead EMS, bad messages both ways, bad
+parameters at start and at run time.
+
+Most cases run in one process (DDS discovery OFF) with a scripted stand-in EMS node that answers
+like OnlineEms except where the script injects a fault; the kill-and-restart case runs the EMS and
+the sim as processes (LOCALHOST discovery, a domain id of its own, never beyond this machine).
+"""
+from __future__ import annotations
+
+import math
+import os
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+pytest.importorskip("hev_ems_msgs")
+
+from hev_ems_ros import ros_env  # noqa: E402
+from hev_ems_ros.cycles import compute_demand, load_cycle  # noqa: E402
+from hev_ems_ros.errors import UserError  # noqa: E402
+from hev_ems_ros.plant import FALLBACK, MOTOR_TORQUE, SATURATION_FLAGS  # noqa: E402
+from hev_ems_ros.strategies.adaptive import OnlineEms  # noqa: E402
+from hev_ems_ros.vehicle import load_vehicle  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+STEPS = 100
+TIMEOUT_S = 0.05
+STATUS_OK, STATUS_SATURATED, STATUS_FALLBACK = 0, 1, 2
+GRAPH, MESSAGES, PARAMS = "ROS graph: EMS silent, late or dead", "ROS messages", "ROS parameters"
+
+
+@pytest.fixture(scope="module")
+def vehicle():
+    return load_vehicle("default")
+
+
+@pytest.fixture(scope="module")
+def nedc():
+    return load_cycle("nedc")
+
+
+@pytest.fixture(scope="module")
+def demand(vehicle, nedc):
+    return compute_demand(nedc, vehicle)
+
+
+# -- a scripted stand-in EMS -------------------------------------------------------------------
+
+
+class ScriptedEms:
+    """Answers each demand with OnlineEms's split, except where ``script[step]`` says:
+    silent (no reply), late (the reply goes out with the next demand's), duplicate (twice),
+    old (first a copy of the previous step's reply), wrong_then_ok (a reply for step+1000 first),
+    wrong_only (only that), nan (NaN motor torque), unbalanced (all zero, status OK), beyond
+    (motor +1e6 N m, brake balancing it: beyond the limits), excess (motor +1e6 N m alone)."""
+
+    def __init__(self, context, vehicle, script: dict[int, str]):
+        from hev_ems_msgs.msg import PowertrainDemand, TorqueSplit
+        from rclpy.node import Node
+
+        self.node = Node("scripted_ems", context=context, start_parameter_services=False)
+        self.core = OnlineEms(vehicle)
+        self.k_em = vehicle.machine.speed_ratio_to_engine
+        self.script = dict(script)
+        self.held: list = []
+        self.sent: dict[int, tuple] = {}  # step -> (on, ti, te, tb) of the good answer
+        self._cls = TorqueSplit
+        self.pub = self.node.create_publisher(TorqueSplit, ros_env.TOPIC_TORQUE_SPLIT, ros_env.qos_torque_split())
+        self.node.create_subscription(PowertrainDemand, ros_env.TOPIC_DEMAND, self.on_demand, ros_env.qos_demand())
+
+    def msg(self, step, on, ti, te, tb, status=STATUS_OK, s=float("nan")):
+        m = self._cls()
+        m.step = int(step)
+        m.engine_on = bool(on)
+        m.engine_torque_nm, m.motor_torque_nm, m.brake_torque_nm = float(ti), float(te), float(tb)
+        m.equivalence_factor = float(s)
+        m.status = status
+        return m
+
+    def on_demand(self, d) -> None:
+        k = int(d.step)
+        for m in self.held:
+            self.pub.publish(m)
+        self.held = []
+        if k == 0:
+            self.core.reset(d.soe)
+        dec = self.core.decide(k, d.dt_s, d.shaft_speed_radps, d.shaft_torque_nm, int(d.gear), d.soe,
+                               vehicle_speed_mps=d.vehicle_speed_mps)
+        good_t = (dec.engine_on, dec.engine_torque_nm, dec.motor_torque_nm, dec.brake_torque_nm)
+        self.sent[k] = good_t
+        good = self.msg(k, *good_t, status={"OK": 0, "SATURATED": 1}.get(dec.status, 2), s=dec.equivalence_factor)
+        action = self.script.get(k, "ok")
+        t = float(d.shaft_torque_nm)
+        out = {
+            "ok": [good], "silent": [], "duplicate": [good, good],
+            "old": [self.msg(k - 1, *self.sent.get(k - 1, good_t)), good],
+            "wrong_then_ok": [self.msg(k + 1000, *good_t), good], "wrong_only": [self.msg(k + 1000, *good_t)],
+            "nan": [self.msg(k, good_t[0], good_t[1], float("nan"), good_t[3])],
+            "unbalanced": [self.msg(k, False, 0.0, 0.0, 0.0)],
+            "beyond": [self.msg(k, False, 0.0, 1e6, t - self.k_em * 1e6)],
+            "excess": [self.msg(k, False, 0.0, 1e6, 0.0)],
+        }
+        if action == "late":
+            self.held.append(good)
+            return
+        for m in out[action]:
+            self.pub.publish(m)
+
+
+def run_scripted(context, vehicle, cycle, script, steps=STEPS, timeout_s=TIMEOUT_S):
+    """SimNode (its own declared fallback) against ScriptedEms; (summary, states, diagnostics)."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from hev_ems_msgs.msg import PowertrainState
+    from rclpy.parameter import Parameter
+
+    from hev_ems_ros.ros_util import make_executor
+    from hev_sim_node.node import SimNode
+
+    ems = ScriptedEms(context, vehicle, script)
+    sim = SimNode(context=context, vehicle=vehicle, cycle=cycle,
+                  parameter_overrides=[Parameter("max_steps", value=steps), Parameter("reply_timeout_s", value=timeout_s),
+                                       Parameter("wait_for_subscribers", value=1),
+                                       Parameter("start_timeout_s", value=10.0)])
+    states, diags = [], []
+    sim.create_subscription(PowertrainState, ros_env.TOPIC_STATE, states.append, ros_env.qos_state())
+    sim.create_subscription(DiagnosticArray, ros_env.TOPIC_DIAGNOSTICS, diags.append, ros_env.qos_diagnostics())
+    ex = make_executor(context)
+    ex.add_node(sim)
+    ex.add_node(ems.node)
+    try:
+        summary = sim.run(ex)
+        for _ in range(50):
+            if len(states) >= summary.steps:
+                break
+            ex.spin_once(timeout_sec=0.02)
+        ex.spin_once(timeout_sec=0.02)
+    finally:
+        ex.shutdown()
+        sim.destroy_node()
+        ems.node.destroy_node()
+    return summary, sorted(states, key=lambda s: s.step), diags, ems
+
+
+def fallback_steps(states) -> list[int]:
+    return [s.step for s in states if s.flags & FALLBACK]
+
+
+def assert_fallback_split_applied(vehicle, demand, states, k):
+    """State k carries the declared fallback (a fresh OnlineEms's fallback_split at the step's SoE)."""
+    soe_start = states[k - 1].soe if k > 0 else 0.5
+    d = OnlineEms(vehicle).fallback_split(float(demand.shaft_speed_radps[k]), float(demand.shaft_torque_nm[k]),
+                                          int(demand.gear[k]), soe_start)
+    s = states[k]
+    assert s.motor_torque_nm == pytest.approx(d.motor_torque_nm, abs=1e-9), k
+    assert s.engine_on == d.engine_on and s.engine_torque_nm == pytest.approx(d.engine_torque_nm, abs=1e-9), k
+
+
+def warnings_from(diags, hardware_id="hev_sim"):
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    return [st for msg in diags for st in msg.status
+            if st.hardware_id == hardware_id and st.level == DiagnosticStatus.WARN]
+
+
+# -- EMS silent or late ------------------------------------------------------------------------
+
+
+@pytest.mark.fault(case=GRAPH, fault="EMS silent for steps 23 and 50-52, its reply to step 60 late (sent after "
+                   "the sim's 50 ms timeout)",
+                   expected="sim waits the timeout, applies OnlineEms.fallback_split (FLAG_FALLBACK in the state, "
+                   "/diagnostics WARN, counted: timeouts, fallbacks), ignores and counts the late reply, and "
+                   "takes the EMS's split again from the next step")
+def test_silent_and_late_ems_fall_back_and_recover(rclpy_context, vehicle, nedc, demand, capfd):
+    script = {23: "silent", 50: "silent", 51: "silent", 52: "silent", 60: "late"}
+    summary, states, diags, ems = run_scripted(rclpy_context, vehicle, nedc, script)
+    assert summary.complete and summary.steps == STEPS
+    assert [s.step for s in states] == list(range(STEPS))
+    assert fallback_steps(states) == [23, 50, 51, 52, 60]
+    assert summary.timeouts == 5 and summary.fallbacks == 5 and summary.invalid_replies == 0
+    assert summary.late_replies == 1 and summary.ignored_replies == 1
+    for k in (23, 50, 51, 52, 60):
+        assert_fallback_split_applied(vehicle, demand, states, k)
+    for k in (22, 24, 53, 61, 99):  # back to the EMS: its own split applied
+        on, ti, te, tb = ems.sent[k]
+        assert not states[k].flags & FALLBACK
+        assert states[k].motor_torque_nm == pytest.approx(te, abs=1e-9)
+    assert all(s.demand_met for s in states)
+    warn = warnings_from(diags)
+    assert warn and "fallback split applied" in warn[-1].message
+    values = {kv.key: kv.value for kv in warn[-1].values}
+    assert values["fallbacks"] == "5" and values["late_replies"] == "1"
+    err = capfd.readouterr().err
+    assert "step 50: no EMS reply within 0.05 s, fallback split applied" in err
+    assert "ignored a late EMS reply for step 60" in err
+
+
+@pytest.mark.fault(case=GRAPH, fault="EMS replies twice, replays the previous step's reply, replies for a step "
+                   "never asked (step+1000); 15 duplicates in a row",
+                   expected="sim applies only the reply to the awaited step; ignores the others, counts them by "
+                   "kind (duplicate, wrong step) in the summary; logs the first 3 and the 10th of a kind only")
+def test_wrong_step_duplicate_and_out_of_order_replies_are_ignored(rclpy_context, vehicle, nedc, capfd):
+    script = {12: "duplicate", 13: "old", 14: "wrong_then_ok", 16: "wrong_only"}
+    script.update({k: "duplicate" for k in range(60, 75)})
+    summary, states, diags, ems = run_scripted(rclpy_context, vehicle, nedc, script)
+    assert summary.complete and [s.step for s in states] == list(range(STEPS))
+    assert summary.duplicate_replies == 17 and summary.wrong_step_replies == 2 and summary.late_replies == 0
+    assert summary.ignored_replies == 19
+    assert fallback_steps(states) == [16] and summary.timeouts == 1  # only the reply for another step came
+    for k in (12, 13, 14, 60, 74):
+        assert states[k].motor_torque_nm == pytest.approx(ems.sent[k][2], abs=1e-9)
+    err = capfd.readouterr().err
+    dup_lines = [ln for ln in err.splitlines() if "ignored a duplicate EMS reply" in ln]
+    assert len(dup_lines) == 4, dup_lines  # 1st, 2nd, 3rd, 10th
+    assert "duplicate_replies: 10 so far" in dup_lines[-1]
+    assert "ignored an EMS reply for step 1014 (awaiting 14)" in err
+
+
+@pytest.mark.fault(case=MESSAGES, fault="EMS reply with a NaN motor torque; all-zero reply for a traction demand "
+                   "(unbalanced); motor +1e6 N m balanced by the brake (beyond the limits); motor +1e6 N m alone",
+                   expected="sim never applies NaN: non-finite and demand-missing replies are replaced by the "
+                   "fallback split (counted as invalid_replies, FLAG_FALLBACK); the over-limit but sufficient one "
+                   "is applied, saturated and flagged by the plant; every step's demand is met")
+def test_invalid_replies_are_replaced_by_the_fallback(rclpy_context, vehicle, nedc, demand):
+    script = {11: "nan", 49: "unbalanced", 55: "beyond", 15: "excess"}
+    summary, states, diags, ems = run_scripted(rclpy_context, vehicle, nedc, script)
+    assert summary.complete and [s.step for s in states] == list(range(STEPS))
+    assert fallback_steps(states) == [11, 49, 55]
+    assert summary.invalid_replies == 3 and summary.fallbacks == 3 and summary.timeouts == 0
+    for k in (11, 49, 55):
+        assert_fallback_split_applied(vehicle, demand, states, k)
+    fields = ("soe", "fuel_rate_gps", "fuel_total_g", "battery_current_a", "battery_power_w", "engine_torque_nm",
+              "motor_torque_nm", "brake_torque_nm")
+    assert all(math.isfinite(getattr(s, f)) for s in states for f in fields)
+    assert all(s.demand_met for s in states)  # the whole loop meets the demand
+    s15 = states[15]  # over the limit but enough: applied, clipped by the plant, flagged
+    assert not s15.flags & FALLBACK and s15.flags & MOTOR_TORQUE and s15.flags & SATURATION_FLAGS
+    assert s15.motor_torque_nm < 1e3
+
+
+# -- bad demands to the EMS ----------------------------------------------------------------------
+
+BAD_DEMANDS = [
+    ("NaN dt", {"dt_s": float("nan")}, True),
+    ("negative dt", {"dt_s": -1.0}, True),
+    ("inf dt", {"dt_s": float("inf")}, True),
+    ("NaN torque", {"shaft_torque_nm": float("nan")}, False),
+    ("inf torque", {"shaft_torque_nm": float("inf")}, False),
+    ("NaN shaft speed", {"shaft_speed_radps": float("nan")}, True),
+    ("negative shaft speed", {"shaft_speed_radps": -50.0}, True),
+    ("absurd shaft speed", {"shaft_speed_radps": 1e5}, False),
+    ("absurd shaft speed, braking", {"shaft_speed_radps": 1e5, "shaft_torque_nm": -40.0}, True),
+    ("soe above 1", {"soe": 1.5}, True),
+    ("soe below 0", {"soe": -0.2}, True),
+    ("NaN soe", {"soe": float("nan")}, True),
+    ("NaN vehicle speed", {"vehicle_speed_mps": float("nan")}, True),
+    ("absurd vehicle speed", {"vehicle_speed_mps": 1e4}, True),
+    ("NaN acceleration", {"vehicle_accel_mps2": float("nan")}, True),
+]
+
+
+@pytest.mark.fault(case=MESSAGES, fault="PowertrainDemand with NaN/inf/negative dt, NaN/inf torque, NaN/negative/"
+                   "absurd (1e5 rad/s) shaft speed, soe 1.5 / -0.2 / NaN, NaN or absurd vehicle speed, NaN accel",
+                   expected="EmsNode never publishes NaN: status FALLBACK with the fallback split, balanced "
+                   "(engine + motor + brake = demand) whenever the demand torque is known and some component can "
+                   "turn; counted (invalid_demands), /diagnostics WARN; the next valid demand is decided normally")
+def test_ems_answers_bad_demands_with_a_safe_fallback(rclpy_context, vehicle):
+    from diagnostic_msgs.msg import DiagnosticArray
+    from hev_ems_msgs.msg import PowertrainDemand, TorqueSplit
+    from rclpy.node import Node
+
+    from hev_ems_ros.node import EmsNode
+    from hev_ems_ros.ros_util import make_executor
+
+    ems = EmsNode(context=rclpy_context, vehicle=vehicle)
+    probe = Node("probe", context=rclpy_context, start_parameter_services=False)
+    replies: dict[int, list] = {}
+    diags = []
+    probe.create_subscription(TorqueSplit, ros_env.TOPIC_TORQUE_SPLIT,
+                              lambda m: replies.setdefault(m.step, []).append(m), ros_env.qos_torque_split())
+    probe.create_subscription(DiagnosticArray, ros_env.TOPIC_DIAGNOSTICS, diags.append, ros_env.qos_diagnostics())
+    pub = probe.create_publisher(PowertrainDemand, ros_env.TOPIC_DEMAND, ros_env.qos_demand())
+    ex = make_executor(rclpy_context)
+    ex.add_node(ems)
+    ex.add_node(probe)
+    k_em = vehicle.machine.speed_ratio_to_engine
+
+    def ask(step, **fields):
+        m = PowertrainDemand()
+        base = {"dt_s": 1.0, "vehicle_speed_mps": 10.0, "vehicle_accel_mps2": 0.2, "gear": 2,
+                "shaft_speed_radps": 150.0, "shaft_torque_nm": 40.0, "soe": 0.5}
+        for name, value in (base | fields).items():
+            setattr(m, name, value)
+        m.step = step
+        pub.publish(m)
+        for _ in range(200):
+            if step in replies:
+                return replies[step][0]
+            ex.spin_once(timeout_sec=0.01)
+        raise AssertionError(f"no reply to step {step}")
+
+    try:
+        for _ in range(100):
+            if pub.get_subscription_count() >= 1:
+                break
+            ex.spin_once(timeout_sec=0.01)
+        first = ask(0)
+        assert first.status in (STATUS_OK, STATUS_SATURATED) and math.isfinite(first.equivalence_factor)
+        for i, (name, fields, balanced) in enumerate(BAD_DEMANDS, start=1):
+            r = ask(i, **fields)
+            torques = (r.engine_torque_nm, r.motor_torque_nm, r.brake_torque_nm)
+            assert all(math.isfinite(t) for t in torques), (name, torques)
+            assert r.status == STATUS_FALLBACK, (name, r.status)
+            t_dem = fields.get("shaft_torque_nm", 40.0)
+            delivered = k_em * r.motor_torque_nm + (r.engine_torque_nm if r.engine_on else 0.0) + r.brake_torque_nm
+            if balanced:
+                assert delivered == pytest.approx(t_dem, abs=1e-6 * max(1.0, abs(t_dem))), (name, torques)
+            else:  # unknown torque, or no component can turn: nothing asked of the powertrain
+                assert not r.engine_on and torques[:2] == (0.0, 0.0), (name, torques)
+        last = ask(len(BAD_DEMANDS) + 1)
+        assert last.status in (STATUS_OK, STATUS_SATURATED) and math.isfinite(last.equivalence_factor)
+        assert ems.counts["invalid_demands"] == len(BAD_DEMANDS)
+        assert ems.counts["fallback"] == len(BAD_DEMANDS)
+        for _ in range(10):
+            ex.spin_once(timeout_sec=0.01)
+        assert warnings_from(diags, "hev_ems")
+    finally:
+        ex.shutdown()
+        probe.destroy_node()
+        ems.destroy_node()
+
+
+# -- EMS killed and restarted (processes) --------------------------------------------------------
+
+
+@pytest.fixture
+def own_domain(monkeypatch):
+    """A ROS domain of its own for a multi-process test (other test runs on this machine stay apart);
+    discovery LOCALHOST: never beyond this machine."""
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(60, 99)))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+@pytest.mark.fault(case=GRAPH, fault="EMS process SIGKILLed at step 40 of a --processes run (no reply), then "
+                   "started again by the loop",
+                   expected="the run completes; the sim falls back (FLAG_FALLBACK on the steps without an EMS, from "
+                   "step 40 on, counted) and uses the new EMS once it answers; `hev-ems check` reports the fallback "
+                   "count and steps")
+def test_ems_killed_and_restarted_mid_run(tmp_path, monkeypatch, own_domain, vehicle, nedc, capsys):
+    import fault_cores
+
+    from hev_ems_ros import cli
+    from hev_ems_ros.bag import BagReader
+    from hev_ems_ros.loop import run_closed_loop
+
+    marker = tmp_path / "killed"
+    monkeypatch.setenv(fault_cores.KILL_AT_ENV, "40")
+    monkeypatch.setenv(fault_cores.MARKER_ENV, str(marker))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in (str(HERE), os.environ.get("PYTHONPATH", "")) if p))
+    bag = tmp_path / "restart.mcap"
+    steps = 600
+    result = run_closed_loop(nedc, vehicle, bag, {}, processes=True, max_steps=steps, reply_timeout_s=TIMEOUT_S,
+                             core_factory=fault_cores.KillingEms, start_timeout_s=30.0)
+    assert marker.is_file(), "the EMS did not reach step 40"
+    s = result.summary
+    assert s["complete"] and s["steps"] == steps, s
+    assert result.ems_restarts == 1 and "started it again" in result.warnings[0]
+    states = BagReader(bag).columns(ros_env.TOPIC_STATE)
+    assert states["step"].tolist() == list(range(steps))
+    fb = np.flatnonzero(states["flags"].astype(int) & FALLBACK)
+    assert fb.size == s["fallbacks"] and s["fallbacks"] == s["timeouts"] >= 1
+    assert fb[0] == 40 and fb[-1] < steps - 50, fb  # from the kill on, and the new EMS took over
+    assert not (states["flags"][fb[-1] + 1:].astype(int) & FALLBACK).any()
+    assert np.isfinite(states["soe"]).all() and states["demand_met"].all()
+
+    capsys.readouterr()
+    assert cli.main(["check", str(bag), "--method", "pmp", "--json"]) == 0
+    import json
+
+    data = json.loads(capsys.readouterr().out)
+    assert data["fallback_steps"] == s["fallbacks"]
+    assert data["fallback_step_ranges"][0][0] == 40
+    assert sum(b - a + 1 for a, b in data["fallback_step_ranges"]) == s["fallbacks"]
+    assert cli.main(["check", str(bag), "--method", "pmp"]) == 0
+    out = capsys.readouterr().out
+    assert f"fallback split on {s['fallbacks']} steps: 40" in out
+
+
+# -- parameters ----------------------------------------------------------------------------------
+
+
+@pytest.mark.fault(case=PARAMS, fault="EmsNode started with time_constant_s=-5, time_constant_s='fast', "
+                   "s_min_rel=s_max_rel=1, strategy 'magic'; `hev-ems-node -p time_constant_s:=-5.0`",
+                   expected="construction fails naming the parameter and the reason; the executable exits 2 with "
+                   "one line on stderr, no traceback")
+def test_ems_node_rejects_bad_parameters_at_start(rclpy_context, vehicle, capsys):
+    from rclpy.parameter import Parameter
+
+    from hev_ems_ros import node as ems_node
+
+    cases = [([Parameter("time_constant_s", value=-5.0)], ("time_constant_s", "out of range")),
+             ([Parameter("time_constant_s", value="fast")], ("time_constant_s", "STRING")),
+             ([Parameter("s_min_rel", value=1.0), Parameter("s_max_rel", value=1.0)], ("s_min_rel", "below")),
+             ([Parameter("strategy", value="magic")], ("strategy", "magic", "unknown"))]
+    for overrides, words in cases:
+        with pytest.raises(Exception) as info:  # noqa: PT011 (rclpy's or ours: the message matters)
+            ems_node.EmsNode(context=rclpy_context, vehicle=vehicle, parameter_overrides=overrides)
+        for w in words:
+            assert w in str(info.value), (w, str(info.value))
+    from rclpy.context import Context
+
+    ctx = Context()  # an integer for a float parameter on the command line is that number
+    import rclpy
+
+    rclpy.init(context=ctx, args=["hev-ems-node", "--ros-args", "-p", "time_constant_s:=60"])
+    try:
+        n = ems_node.EmsNode(context=ctx, vehicle=vehicle)
+        assert n.get_parameter("time_constant_s").value == 60.0
+        n.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
+    capsys.readouterr()
+    assert ems_node.main(["hev-ems-node", "--ros-args", "-p", "time_constant_s:=-5.0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "time_constant_s" in err[0] and "Traceback" not in err[0]
+
+
+@pytest.mark.fault(case=PARAMS, fault="SimNode started with reply_timeout_s=-1, reply_timeout_s='x', cycle "
+                   "'nope', vehicle 'nope', mode 'warp'; `hev-sim-node -p reply_timeout_s:=-1.0`",
+                   expected="UserError naming the parameter (or cycle/vehicle) and the reason; the executable "
+                   "exits 2 with one line on stderr, no traceback")
+def test_sim_node_rejects_bad_parameters_at_start(rclpy_context, capsys):
+    from rclpy.parameter import Parameter
+
+    from hev_sim_node import node as sim_node
+
+    cases = [(Parameter("reply_timeout_s", value=-1.0), ("reply_timeout_s", "out of range")),
+             (Parameter("reply_timeout_s", value="x"), ("reply_timeout_s", "STRING")),
+             (Parameter("cycle", value="nope"), ("cycle", "nope")),
+             (Parameter("vehicle", value="nope"), ("vehicle", "nope")),
+             (Parameter("mode", value="warp"), ("mode", "warp"))]
+    for override, words in cases:
+        with pytest.raises(UserError) as info:
+            sim_node.SimNode(context=rclpy_context, parameter_overrides=[override])
+        for w in words:
+            assert w in str(info.value), (w, str(info.value))
+    capsys.readouterr()
+    assert sim_node.main(["hev-sim-node", "--ros-args", "-p", "reply_timeout_s:=-1.0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "reply_timeout_s" in err[0] and "Traceback" not in err[0], err
+
+
+@pytest.mark.fault(case=PARAMS, fault="SetParameters service calls (`ros2 param set` style) to a running EmsNode: "
+                   "s_fixed=-1 (out of range), s_fixed='high' (type), s_min_rel=1 with s_max_rel=1 (inconsistent), "
+                   "soe_target=0.95 (outside the battery window), vehicle (read-only); then s_fixed=2.5, s_fixed=3 (an integer)",
+                   expected="each invalid call: successful False with the reason, the split unchanged; the valid "
+                   "ones: successful, the next TorqueSplit uses equivalence factor 2.5 (then 3.0)")
+def test_runtime_parameter_changes_via_the_service(rclpy_context, vehicle):
+    from hev_ems_msgs.msg import PowertrainDemand, TorqueSplit
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from hev_ems_ros.node import EmsNode
+    from hev_ems_ros.ros_util import make_executor
+
+    ems = EmsNode(context=rclpy_context, vehicle=vehicle, parameter_overrides=[Parameter("strategy", value="fixed")])
+    probe = Node("param_probe", context=rclpy_context, start_parameter_services=False)
+    client = probe.create_client(SetParameters, f"/{ems.get_name()}/set_parameters")
+    replies: dict[int, TorqueSplit] = {}
+    probe.create_subscription(TorqueSplit, ros_env.TOPIC_TORQUE_SPLIT, lambda m: replies.__setitem__(m.step, m),
+                              ros_env.qos_torque_split())
+    pub = probe.create_publisher(PowertrainDemand, ros_env.TOPIC_DEMAND, ros_env.qos_demand())
+    ex = make_executor(rclpy_context)
+    ex.add_node(ems)
+    ex.add_node(probe)
+
+    def set_param(name, value):
+        req = SetParameters.Request()
+        req.parameters = [Parameter(name, value=value).to_parameter_msg()]
+        future = client.call_async(req)
+        ex.spin_until_future_complete(future, timeout_sec=5.0)
+        assert future.done(), "no answer from the parameter service"
+        return future.result().results[0]
+
+    def step(k):
+        m = PowertrainDemand(step=k, dt_s=1.0, vehicle_speed_mps=10.0, gear=2, shaft_speed_radps=150.0,
+                             shaft_torque_nm=40.0, soe=0.5)
+        pub.publish(m)
+        for _ in range(200):
+            if k in replies:
+                return replies[k]
+            ex.spin_once(timeout_sec=0.01)
+        raise AssertionError(f"no reply to step {k}")
+
+    try:
+        assert client.wait_for_service(timeout_sec=5.0)
+        for _ in range(100):
+            if pub.get_subscription_count() >= 1:
+                break
+            ex.spin_once(timeout_sec=0.01)
+        s0 = step(0).equivalence_factor
+        assert math.isfinite(s0) and s0 != 2.5
+        bad = [("s_fixed", -1.0, ("s_fixed", "out of range")), ("s_fixed", "high", ("Wrong parameter type",)),
+               ("soe_target", 0.95, ("soe_target", "soe_limits")), ("vehicle", "other", ("read-only",))]
+        for i, (name, value, words) in enumerate(bad, start=1):
+            r = set_param(name, value)
+            assert not r.successful, (name, value)
+            for w in words:
+                assert w in r.reason, (w, r.reason)
+            assert step(i).equivalence_factor == s0  # nothing changed
+        assert set_param("s_max_rel", 1.0).successful  # valid with s_min_rel 0.7
+        clash = set_param("s_min_rel", 1.0)  # in range, but not below s_max_rel: our validation
+        assert not clash.successful and "s_min_rel: 1 must be below s_max_rel (1)" in clash.reason, clash.reason
+        assert ems.get_parameter("s_min_rel").value == 0.7
+        ok = set_param("s_fixed", 2.5)
+        assert ok.successful, ok.reason
+        after = step(len(bad) + 1)
+        assert after.equivalence_factor == 2.5 and after.status in (STATUS_OK, STATUS_SATURATED)
+        assert ems.get_parameter("s_fixed").value == 2.5
+        as_int = set_param("s_fixed", 3)  # `ros2 param set /hev_ems s_fixed 3` sends an integer
+        assert as_int.successful, as_int.reason
+        assert step(len(bad) + 2).equivalence_factor == 3.0
+    finally:
+        ex.shutdown()
+        probe.destroy_node()
+        ems.destroy_node()
