@@ -382,8 +382,8 @@ def _machine_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[n
 
 
 FITS = ("quadratic", "two_branch")
-DEFAULT_FUEL_FIT = "quadratic"  # "two_branch" is better on every case measured; see docs/CONVEX_MODEL_GAP.md
-DEFAULT_ELECTRIC_FIT = "quadratic"
+DEFAULT_FUEL_FIT = "two_branch"  # better than the paper's "quadratic" on every case measured: docs/CONVEX_MODEL_GAP.md
+DEFAULT_ELECTRIC_FIT = "two_branch"
 
 
 def _branch_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[np.ndarray, ...]:
@@ -402,7 +402,7 @@ def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100
                      fuel_fit: str = DEFAULT_FUEL_FIT, electric_fit: str = DEFAULT_ELECTRIC_FIT) -> ConvexModel:
     """Fit Eq. 25-26 on the vehicle's maps and freeze the battery at ``soe_ref`` (Eq. 22-23).
 
-    ``fuel_fit`` / ``electric_fit``: "quadratic" (the paper's, default) or "two_branch"; see the
+    ``fuel_fit`` / ``electric_fit``: "two_branch" (default) or "quadratic" (the paper's); see the
     module docstring. ``a0..b2`` are the paper's single quadratics whatever the choice.
     """
     if not (isinstance(soe_ref, (int, float)) and 0.0 <= soe_ref <= 1.0):

@@ -49,7 +49,9 @@ class MethodRun:
         }
         if "equivalence_factor" in self.strategy.info:
             out["equivalence_factor"] = self.strategy.info["equivalence_factor"]
-        out["info"] = self.strategy.info
+        # per-step arrays stay in Python (``strategy.info``); the JSON carries the scalars
+        out["info"] = {k: v for k, v in self.strategy.info.items()
+                       if k != "per_step" and not isinstance(v, np.ndarray)}
         return out
 
 
@@ -81,6 +83,7 @@ class OfflineRun:
             "cycle": self.cycle, "vehicle": self.vehicle.name, "vehicle_source": self.vehicle.source,
             "engine_onoff": self.engine_onoff, "distance_km": self.demand.distance_m / 1000.0,
             "soe_initial": self.soe0, "s_ref": self.s_ref,
+            "convex_model": {"fuel_fit": self.model.fuel_fit, "electric_fit": self.model.electric_fit},
             "charge_correction": "fuel_g + s_ref (SoE_0 - SoE_N) E_max / H_f, s_ref = PMP on/off factor",
             "results": results,
         }

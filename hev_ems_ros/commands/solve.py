@@ -24,6 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dp-soe-points", type=int, default=None, help="DP SoE grid size (default: the DP's own)")
     p.add_argument("--grid", default=None, metavar="N,N,...",
                    help="DP grid-convergence study over these SoE grid sizes, e.g. 500,1000,2000,4000")
+    p.add_argument("--fit", choices=("two_branch", "quadratic"), default=None,
+                   help="convex model of PMP and cvx: two_branch (default, max of two quadratics) or quadratic "
+                   "(the paper's Eq. 25-26)")
     p.add_argument("--json", action="store_true", help="print JSON (the contract of DESIGN.md)")
     p.add_argument("--export", type=Path, default=None, metavar="DIR", help="write one trajectory CSV per method")
     p.set_defaults(func=run)
@@ -84,8 +87,13 @@ def run(args: argparse.Namespace) -> int:
                 print("  " + ", ".join(f"{k} {v:.6g}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
         return 0
     dp_options = {"n_soe": args.dp_soe_points} if args.dp_soe_points else None
+    model = None
+    if args.fit:
+        from ..convex_model import fit_convex_model
+
+        model = fit_convex_model(vehicle, fuel_fit=args.fit, electric_fit=args.fit)
     result = solve_offline(vehicle, demand, methods, engine_onoff=not args.no_engine_onoff, soe0=args.soe0,
-                           dp_options=dp_options, progress=None if not args.json else False)
+                           dp_options=dp_options, model=model, progress=None if not args.json else False)
     data = result.to_dict()
     if args.export:
         data["exported"] = [str(p) for p in export(result, args.export)]
