@@ -245,14 +245,15 @@ def _run_in_process(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_
         for n in nodes:
             executor.add_node(n)
         setup_s = time.perf_counter() - t_setup
-        summary = sim.run(executor)
-        loop_s = summary.wall_s
-        try:
-            ems.publish_diagnostics()
-            if recorder is not None and recorder.error is None:
-                _drain(executor, recorder, summary.steps, context)
-        except KeyboardInterrupt:
-            summary.interrupted = True
+        with _sigint_requests_stop(sim.request_stop):
+            summary = sim.run(executor)
+            loop_s = summary.wall_s
+            try:
+                ems.publish_diagnostics()
+                if recorder is not None and recorder.error is None:
+                    _drain(executor, recorder, summary.steps, context)
+            except KeyboardInterrupt:
+                summary.interrupted = True
         decision = ems.decision_stats()
         result = LoopResult(bag_path=bag.path if bag else None, summary=summary.to_dict(), decision=decision,
                             ems_counts=dict(ems.counts), params=ems.params, processes=False,
@@ -288,6 +289,33 @@ def _drain(executor, recorder, steps: int, context, timeout_s: float = 2.0) -> N
             executor.spin_once(timeout_sec=0.01)
             return
         executor.spin_once(timeout_sec=0.02)
+
+
+@contextmanager
+def _sigint_requests_stop(stop):
+    """Ctrl-C (SIGINT) calls ``stop()`` (the run ends before its next step, the summary and the
+    bag are finished); a second Ctrl-C raises KeyboardInterrupt at once. A KeyboardInterrupt
+    raised asynchronously inside rclpy's executor can come out of pybind11 as a RuntimeError and
+    lose the summary; a flag cannot. Main thread only (elsewhere: nothing changes)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    presses = [0]
+
+    def handler(signum, frame) -> None:
+        presses[0] += 1
+        if presses[0] > 1:
+            raise KeyboardInterrupt
+        stop()
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 @contextmanager
@@ -388,19 +416,23 @@ def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_t
             interrupted = False
             restarts = 0
             warnings: list[str] = []
+            stop = [False]
             try:
-                while procs["sim"].poll() is None:
-                    status = procs["ems"].poll()
-                    if status is not None:
-                        # exit 2: a configuration error, which a restart repeats; else (a crash, a kill) restart
-                        if status in (0, 2) or restarts >= ems_respawns:
-                            break
-                        restarts += 1
-                        warnings.append(f"the EMS process ended with status {status} during the run; started "
-                                        f"it again ({restarts} of at most {ems_respawns}); the sim applied its "
-                                        "fallback split meanwhile")
-                        procs["ems"] = start_ems()
-                    executor.spin_once(timeout_sec=0.05)
+                with _sigint_requests_stop(lambda: stop.__setitem__(0, True)):
+                    while procs["sim"].poll() is None and not stop[0]:
+                        status = procs["ems"].poll()
+                        if status is not None:
+                            # exit 2: a configuration error, which a restart repeats; else (a crash, a kill) restart
+                            if status in (0, 2) or restarts >= ems_respawns:
+                                break
+                            restarts += 1
+                            warnings.append(f"the EMS process ended with status {status} during the run; started "
+                                            f"it again ({restarts} of at most {ems_respawns}); the sim applied its "
+                                            "fallback split meanwhile")
+                            procs["ems"] = start_ems()
+                        executor.spin_once(timeout_sec=0.05)
+                if stop[0]:
+                    raise KeyboardInterrupt
             except KeyboardInterrupt:
                 interrupted = True
                 _stop(procs["sim"], 10.0)

@@ -94,6 +94,33 @@ def _fig5(run: OfflineRun, path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def _paper_model_section(vehicle, runs: dict[tuple[str, bool], OfflineRun]) -> list[str]:
+    """Gap to DP of PMP and convex with the paper's Eq. 25-26 fits next to the default two-branch fits."""
+    from .convex_model import fit_convex_model
+    from .evaluate import charge_corrected_fuel_g
+
+    paper = fit_convex_model(vehicle, fuel_fit="quadratic", electric_fit="quadratic")
+    md = ["### The paper's convex model (one quadratic per speed) vs ours (two branches)", "",
+          "Same DP reference and charge correction (s_ref of the default model's PMP). Why the default changed: "
+          "docs/CONVEX_MODEL_GAP.md.", "",
+          "| cycle | case | PMP gap, paper fit | PMP gap, two-branch | convex gap, paper fit | convex gap, two-branch |",
+          "|---|---|---|---|---|---|"]
+    for c in PAPER_CYCLES:
+        for onoff in (False, True):
+            ours = runs[(c, onoff)]
+            alt = solve_offline(vehicle, ours.demand, ("pmp", "cvx"), engine_onoff=onoff, soe0=ours.soe0, model=paper)
+            dp = ours.runs["dp"].score.fuel_corrected_g
+
+            def gap_alt(m: str) -> float:  # corrected with the default run's s_ref: one correction for both columns
+                sc = alt.runs[m].score
+                g = charge_corrected_fuel_g(sc.fuel_g, sc.soe_initial, sc.soe_final, vehicle, ours.s_ref)
+                return 100.0 * (g - dp) / dp
+
+            md.append(f"| {c} | {'on/off' if onoff else 'always on'} | {gap_alt('pmp'):+.3f} | "
+                      f"{ours.gap_to_dp_pct('pmp'):+.3f} | {gap_alt('cvx'):+.3f} | {ours.gap_to_dp_pct('cvx'):+.3f} |")
+    return md + [""]
+
+
 def _online_rows(vehicle, runs: dict[tuple[str, bool], OfflineRun], cycles) -> list[dict]:
     from .online_eval import offline_reference, online_row
     from .strategies.adaptive import OnlineEms
@@ -126,8 +153,13 @@ def _online_section(online_rows: dict[str, list[dict]]) -> list[str]:
     return md
 
 
-def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print) -> Path:
-    """Run everything and write ``out_dir/RESULTS.md`` (+ figures and results.json). Returns the path."""
+def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print, cycles: tuple[str, ...] | None = None,
+              grid: tuple[int, ...] = (500, 1000, 2000, 4000)) -> Path:
+    """Run everything and write ``out_dir/RESULTS.md`` (+ figures and results.json). Returns the path.
+
+    ``cycles``: the cycles of the optimality and online tables (default: every bundled cycle; the
+    paper's four are always included); ``grid``: the DP SoE grids of the convergence study.
+    """
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / "figures"
     fig_dir.mkdir(exist_ok=True)
@@ -146,7 +178,7 @@ def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print) -> Path:
     ]
     summary: dict = {"vehicles": {}}
     online_rows: dict[str, list[dict]] = {}
-    all_cycles = bundled_cycle_names()
+    all_cycles = list(bundled_cycle_names() if cycles is None else dict.fromkeys((*PAPER_CYCLES, *cycles)))
     for spec in vehicles:
         try:
             vehicle = load_vehicle(spec)
@@ -178,12 +210,15 @@ def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print) -> Path:
                       f"{b.runs['dp'].score.fuel_corrected_l_per_100km:.3f} | {gaps[2]:+.3f} | {gaps[3]:+.3f} | {saving:.1f} |")
         md += ["", f"Largest |gap| to DP: {worst:.3f} % ({'within' if worst <= GAP_TARGET_PCT else 'OUTSIDE'} the "
                f"{GAP_TARGET_PCT} % target).", ""]
+        # the paper's own convex model (one quadratic per speed) on the paper's cycles, against the same DP
+        progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: the paper's single-quadratic model")
+        md += _paper_model_section(vehicle, runs)
         # DP grid convergence on NEDC, on/off
         from .strategies.dp import grid_study
 
         progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: DP grid study")
         demand = compute_demand(load_cycle("nedc"), vehicle)
-        study = grid_study(vehicle, demand, grids=(500, 1000, 2000, 4000))
+        study = grid_study(vehicle, demand, grids=tuple(grid))
         md += ["### DP grid convergence (NEDC, engine on/off)", "", "| " + " | ".join(study[0].keys()) + " |",
                "|" + "---|" * len(study[0])]
         for row in study:

@@ -208,6 +208,7 @@ class SimNode(Node):
         self._applied = bytearray(self.n_steps)  # per step: REPLY_APPLIED / REPLY_FALLBACK once done
         self.aborted = False
         self.interrupted = False
+        self._stop_requested = False
         self._wall0 = None
         self._wall1 = None
         self.done = False
@@ -396,6 +397,10 @@ class SimNode(Node):
             Path(self.p["summary_path"]).write_text(json.dumps(summary.to_dict(), indent=2))
         return summary
 
+    def request_stop(self) -> None:
+        """End the run before the next step (``interrupted``); safe to call from a signal handler."""
+        self._stop_requested = True
+
     def _run_lockstep(self, executor) -> None:
         timeout = self.p["reply_timeout_s"]
         spin = executor.spin_once
@@ -405,10 +410,10 @@ class SimNode(Node):
             deadline = time.monotonic() + timeout
             while self._reply is None:
                 remaining = deadline - time.monotonic()
-                if remaining <= 0.0 or not ctx.ok():
+                if remaining <= 0.0 or not ctx.ok() or self._stop_requested:
                     break
                 spin(timeout_sec=min(remaining, 0.1))
-            if not ctx.ok():
+            if not ctx.ok() or self._stop_requested:
                 self.interrupted = True
                 return
             if not self.apply(k, self._reply):
@@ -435,12 +440,12 @@ class SimNode(Node):
 
         timer = self.create_timer(period, tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
         try:
-            while not self.done and self.context.ok():
+            while not self.done and self.context.ok() and not self._stop_requested:
                 executor.spin_once(timeout_sec=min(period, 0.1))
         finally:
             timer.cancel()
             self.destroy_timer(timer)
-        if not self.context.ok():
+        if not self.context.ok() or (self._stop_requested and not self.done):
             self.interrupted = True
 
     def summary(self) -> SimSummary:

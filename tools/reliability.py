@@ -26,8 +26,9 @@ across tests/, which has no ``__init__.py``) and mark it::
     def test_ems_killed(...):
         ...
 
-- ``case`` groups rows (existing groups: "Input files", "Plant", "Recordings"; "ROS graph",
-  "Parameters", "Long runs" are placed next; any other name follows). Rows within a group keep
+- ``case`` groups rows. Groups are shown in the order of ``CASE_ORDER`` below ("Input files",
+  "Plant", "Recordings", "ROS graph", "ROS messages", "ROS parameters", "Long runs"), a group
+  going with the first entry it starts with; any other name follows. Rows within a group keep
   the order in which pytest runs them.
 - Hypothesis rows: size them with ``int(os.environ.get("HEV_EMS_FUZZ_EXAMPLES", "<default>"))``
   so that ``--examples N`` scales every row for a long hunt.
@@ -59,8 +60,9 @@ SUITE = "tests/faults"
 REPORT_ENV = "HEV_EMS_FAULT_REPORT"
 DEFAULT_OUT = REPO / "docs" / "RELIABILITY.md"
 OUTCOME_ORDER = ("passed", "failed", "skipped", "xfailed")
-# Groups shown first, in this order; any other group follows in the order pytest ran it.
-CASE_ORDER = ("Input files", "Plant", "Recordings", "ROS graph", "Parameters", "Long runs")
+# Groups are shown in this order (a group goes with the first entry it starts with, e.g.
+# "Recordings (ROS closed loop)" after "Recordings"); others follow in the order pytest ran them.
+CASE_ORDER = ("Input files", "Plant", "Recordings", "ROS graph", "ROS messages", "ROS parameters", "Long runs")
 FUZZ_ENV = "HEV_EMS_FUZZ_EXAMPLES"
 
 
@@ -157,7 +159,10 @@ def render(report: dict, command: str, wall_s: float, when: dt.datetime, example
     groups: dict[str, list[dict]] = {}
     for t in tests:
         groups.setdefault(t.get("case") or "(no case)", []).append(t)
-    order = [c for c in CASE_ORDER if c in groups] + [c for c in groups if c not in CASE_ORDER]
+    def rank(case: str) -> int:
+        return next((i for i, p in enumerate(CASE_ORDER) if case.startswith(p)), len(CASE_ORDER))
+
+    order = sorted(groups, key=rank)  # stable: pytest's order within one rank
     lines += ["| case | cases | outcome |", "|---|---|---|"]
     lines += [f"| {_cell(c)} | {len(groups[c])} | {summary_line(groups[c])} |" for c in order]
     lines += ["", "| case | injected fault | expected handling | outcome | test |", "|---|---|---|---|---|"]

@@ -11,6 +11,7 @@ import copy
 import io
 import math
 import os
+import re
 import shutil
 import tempfile
 from contextlib import redirect_stderr, redirect_stdout
@@ -140,6 +141,10 @@ def cycle_texts(draw) -> str:
     return bom + newline.join([header] + [",".join(r) for r in rows]) + newline
 
 
+CELL_PROBLEMS = ("not a number", "not a finite number", "empty cell", "negative speed", "implausible speed",
+                 "gear must be")
+
+
 def check_cycle_file(path: Path) -> None:
     """Load ``path``; either a valid cycle with a finite demand, or a UserError naming the file."""
     try:
@@ -147,6 +152,8 @@ def check_cycle_file(path: Path) -> None:
     except UserError as exc:
         assert isinstance(exc, InputFileError), f"{type(exc).__name__}: {exc}"
         assert_names_file(exc, path)
+        if any(p in exc.reason for p in CELL_PROBLEMS):  # a bad cell: its line and column are named
+            assert re.fullmatch(r"line \d+, (time_s|speed_kmh|gear)", exc.field or ""), str(exc)
         return
     t, v = cycle.time_s, cycle.speed_mps
     assert np.all(np.isfinite(t)) and np.all(np.isfinite(v)) and np.all(v >= 0)
@@ -341,6 +348,8 @@ def check_vehicle_file(yaml_path: Path, folder: Path) -> bool:
         assert str(folder) in text, f"message names no file of the vehicle: {text}"
         if isinstance(exc, InputFileError):
             assert exc.path.startswith(str(folder)), exc.path
+            if exc.path.endswith(".csv") and ("not a number" in exc.reason or "not a finite" in exc.reason):
+                assert re.fullmatch(r"row \d+, column \w+", exc.field or ""), str(exc)
         return False
     arrays = [vehicle.engine.max_torque.x, vehicle.engine.max_torque.y, vehicle.machine.max_torque.y,
               vehicle.machine.min_torque.y, vehicle.battery.module_ocv_v, vehicle.battery.module_r_dis_ohm,
