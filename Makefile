@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.hev-ems-installed
 
-.PHONY: setup run test bench reproduce clean
+.PHONY: setup run test bench reproduce reliability clean
 
 setup: $(STAMP) ros
 
@@ -32,6 +32,9 @@ clean:
 
 bench: $(STAMP) $(ROS_STAMP)
 	$(PY) bench/run_all.py
+
+reliability: $(STAMP) $(ROS_STAMP)
+	$(PY) tools/reliability.py
 
 reproduce: $(STAMP)
 	$(VENV)/bin/hev-ems reproduce --out docs

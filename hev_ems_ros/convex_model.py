@@ -59,7 +59,7 @@ Overall: the max of the per-speed maxima; the RMS over all samples of all report
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -491,6 +491,41 @@ def fit_report(model: ConvexModel, vehicle: Vehicle, n_torques: int = 50) -> Fit
     )
 
 
+def paper_quadratic_model(model: ConvexModel) -> ConvexModel:
+    """The same model with the paper's single quadratics (a0..b2, Eq. 25-26) as its pieces: the reference
+    that ``hev-ems fit`` reports next to the model actually used."""
+    return replace(model, fuel_pieces=None, electric_pieces=None, fuel_fit="quadratic", electric_fit="quadratic")
+
+
+def piece_crossings_nm(pieces: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray) -> list[list[float] | None]:
+    """Per node, the torques strictly inside (t_lo, t_hi) where the max of two pieces changes piece, ascending.
+
+    ``pieces``: (pieces, nodes, 3). None where the node has one piece or both pieces are equal (a single
+    quadratic); [] where one piece is the max over the whole range. Only 1 or 2 pieces are supported.
+    """
+    n = pieces.shape[1]
+    if pieces.shape[0] == 1:
+        return [None] * n
+    if pieces.shape[0] != 2:
+        raise ValueError(f"piece_crossings_nm: 1 or 2 pieces, got {pieces.shape[0]}")
+    out: list[list[float] | None] = []
+    for k in range(n):
+        d0, d1, d2 = (pieces[1, k] - pieces[0, k]).tolist()
+        lo, hi = float(t_lo[k]), float(t_hi[k])
+        scale = max(abs(pieces[0, k, 0]), abs(pieces[0, k, 1]) * max(abs(lo), abs(hi)), 1.0)
+        if abs(d0) + abs(d1) * max(abs(lo), abs(hi)) + abs(d2) * max(lo * lo, hi * hi) <= 1e-12 * scale:
+            out.append(None)
+            continue
+        if d2 != 0.0:
+            disc = d1 * d1 - 4.0 * d2 * d0
+            roots = [] if disc <= 0.0 else [(-d1 - np.sqrt(disc)) / (2 * d2), (-d1 + np.sqrt(disc)) / (2 * d2)]
+        else:
+            roots = [-d0 / d1] if d1 != 0.0 else []
+        span = hi - lo
+        out.append(sorted(float(r) for r in roots if lo + 1e-9 * span < r < hi - 1e-9 * span))
+    return out
+
+
 __all__ = ["COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "FITS", "ConvexModel", "FitReport",
            "fit_convex_model", "fit_max_of_two_quadratics", "fit_quadratic_nonneg", "fit_quadratic_origin_nonneg",
-           "fit_report", "max_of_pieces", "speed_grid", "RPM"]
+           "fit_report", "max_of_pieces", "paper_quadratic_model", "piece_crossings_nm", "speed_grid", "RPM"]

@@ -408,6 +408,11 @@ def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_t
                     env=env, stdout=logs["ems"], stderr=subprocess.STDOUT)
 
             procs["ems"] = start_ems()
+            if recorder is not None:  # the sim only sees its own matches: let the recorder find the EMS first
+                deadline = time.monotonic() + float(start_timeout_s)
+                while (recorder.matched(ros_env.TOPIC_TORQUE_SPLIT) < 1 and procs["ems"].poll() is None
+                       and time.monotonic() < deadline):
+                    executor.spin_once(timeout_sec=0.02)
             procs["sim"] = subprocess.Popen(
                 [sys.executable, "-m", "hev_sim_node", "--ros-args", "--params-file", str(sim_yaml)],
                 env=env, stdout=logs["sim"], stderr=subprocess.STDOUT)
@@ -431,14 +436,14 @@ def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_t
                                             "fallback split meanwhile")
                             procs["ems"] = start_ems()
                         executor.spin_once(timeout_sec=0.05)
-                if stop[0]:
-                    raise KeyboardInterrupt
-            except KeyboardInterrupt:
+            except KeyboardInterrupt:  # a second Ctrl-C
+                stop[0] = True
+            if stop[0]:
                 interrupted = True
-                _stop(procs["sim"], 10.0)
+                _stop(procs["sim"], 10.0, executor)
             loop_s = time.perf_counter() - t_loop
             if procs["sim"].poll() is None:  # the EMS died first
-                _stop(procs["sim"], 5.0)
+                _stop(procs["sim"], 5.0, executor)
             summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
             if summary is None:
                 raise UserError("the sim process ended without a summary (exit status "
@@ -493,15 +498,21 @@ def _num(text):
         return None
 
 
-def _stop(proc: subprocess.Popen, timeout_s: float) -> None:
-    """SIGINT (the nodes end cleanly on it), then SIGKILL after ``timeout_s``."""
+def _stop(proc: subprocess.Popen, timeout_s: float, executor=None) -> None:
+    """SIGINT (the nodes end cleanly on it), then SIGKILL after ``timeout_s``. With ``executor``
+    it keeps spinning meanwhile: the recorder must take the last steps while the sim finishes
+    (the sim's publishers keep only 10 samples for a reader that does not take them)."""
     import signal
 
     if proc.poll() is not None:
         return
     proc.send_signal(signal.SIGINT)
+    deadline = time.monotonic() + timeout_s
+    if executor is not None:
+        while proc.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.02)
     try:
-        proc.wait(timeout_s)
+        proc.wait(max(deadline - time.monotonic(), 0.0))
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait(5.0)

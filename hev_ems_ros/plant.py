@@ -24,7 +24,7 @@ Rules, in the order they are applied (PLANT.md has the reasons):
 4. Shaft balance. r = T_dem - (k_em T_e + c T_i + T_brake), T_brake <= 0 (a positive command is
    clipped and flagged). r > tol: unmet demand (flagged, ``demand_met`` false). r < -tol: the
    excess goes to the friction brake (flagged ``BRAKE_ADDED``; normal when regeneration is limited).
-   tol = 1e-6 max(1, |T_dem|). A positive brake command is clipped to 0 (and shows in r).
+   tol = 1e-6 max(1, |T_dem|). A positive brake command is clipped to 0 and flagged BRAKE_CLIPPED.
 
 Commands must be finite numbers: a NaN or infinite torque command (or SoE) is rejected with a
 ``UserError`` naming the step and the field, never applied (NaN would reach SoE; inf would be
@@ -53,10 +53,11 @@ SOE_LIMIT = 32  # SoE window moved the machine torque
 FALLBACK = 64  # set by the simulator: the EMS did not answer in time, its fallback split was applied
 AUX_SHED = 128  # battery could not supply the accessory load (its limits hold regardless)
 UNMET_DEMAND = 256  # the shaft got less torque than demanded
+BRAKE_CLIPPED = 512  # a positive (driving) friction-brake command was clipped to 0 (not in the uint8 message)
 
 FLAG_NAMES = {ENGINE_TORQUE: "engine_torque", MOTOR_TORQUE: "motor_torque", BATTERY_LIMIT: "battery_limit",
               BRAKE_ADDED: "brake_added", GEAR_ERROR: "gear_error", SOE_LIMIT: "soe_limit", FALLBACK: "fallback",
-              AUX_SHED: "aux_shed", UNMET_DEMAND: "unmet_demand"}
+              AUX_SHED: "aux_shed", UNMET_DEMAND: "unmet_demand", BRAKE_CLIPPED: "brake_clipped"}
 SATURATION_FLAGS = ENGINE_TORQUE | MOTOR_TORQUE | BATTERY_LIMIT | SOE_LIMIT | UNMET_DEMAND | GEAR_ERROR | AUX_SHED
 
 
@@ -69,7 +70,7 @@ COMMAND_FIELDS = ("engine_torque_nm", "motor_torque_nm", "brake_torque_nm")
 
 def _reject_non_finite(values: tuple, first_step: int | None) -> None:
     """UserError naming the first step (when known) and field whose command is NaN or infinite."""
-    for name, v in zip(COMMAND_FIELDS, values):
+    for name, v in zip(COMMAND_FIELDS, values, strict=True):
         flat = np.ravel(np.asarray(v, dtype=float))
         bad = ~np.isfinite(flat)
         if np.any(bad):
@@ -347,6 +348,7 @@ class Plant:
         k_em = veh.machine.speed_ratio_to_engine
         tb_cmd = controls.brake_torque_nm
         tb = np.minimum(tb_cmd, 0.0)
+        flags |= np.where(tb_cmd > torque_tolerance_nm(tb_cmd), BRAKE_CLIPPED, 0)
         tol = torque_tolerance_nm(t_dem)
         resid = t_dem - (k_em * te + np.where(drives, ti, 0.0) + tb)
         excess = resid < -tol
@@ -411,6 +413,8 @@ class Plant:
         flags |= f
         # rule 4: shaft balance
         tb = min(tb_cmd, 0.0)
+        if tb_cmd > 1e-6 * max(1.0, abs(tb_cmd)):
+            flags |= BRAKE_CLIPPED
         tol = 1e-6 * max(1.0, abs(t_dem))
         resid = t_dem - (mach.speed_ratio_to_engine * te + (ti if drives else 0.0) + tb)
         unmet = 0.0

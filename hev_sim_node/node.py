@@ -371,6 +371,8 @@ class SimNode(Node):
                 raise UserError(f"no EMS found: {self._pub_demand.get_subscription_count()} of {need} subscriber(s) "
                                 f"on {ros_env.TOPIC_DEMAND} after {self.p['start_timeout_s']} s (is hev-ems-node "
                                 f"running with the same ROS_DOMAIN_ID={_domain()}?)")
+            if self._stop_requested:
+                raise KeyboardInterrupt
             executor.spin_once(timeout_sec=0.02)
 
     def run(self, executor, *, wait: bool = True) -> SimSummary:
@@ -495,8 +497,14 @@ def main(argv: list[str] | None = None) -> int:
     from hev_ems_ros.ros_env import ensure_local_dds
     from hev_ems_ros.ros_util import make_executor
 
+    from rclpy.signals import SignalHandlerOptions
+
+    from hev_ems_ros.loop import _sigint_requests_stop
+
     ensure_local_dds()
-    rclpy.init(args=argv)
+    # Ctrl-C / SIGINT: the run stops before its next step and the states are delivered (not a
+    # KeyboardInterrupt inside the executor, which can lose the last step or the summary)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.SIGTERM)
     node = recorder = bag = None
     code = 1
     try:
@@ -519,8 +527,9 @@ def main(argv: list[str] | None = None) -> int:
                 raise UserError(f"cannot write bag {bag.path}: {exc.strerror or exc}") from None
             recorder = Recorder(bag, context=node.context)
             executor.add_node(recorder)
-        summary = node.run(executor)
-        node.wait_delivered()
+        with _sigint_requests_stop(node.request_stop):
+            summary = node.run(executor)
+            node.wait_delivered()
         code = 0 if summary.complete else 1
         if recorder is not None:
             end = time.monotonic() + 0.5

@@ -12,9 +12,10 @@ from hev_ems_ros.cycles import compute_demand, load_cycle
 from hev_ems_ros.errors import UserError
 from hev_ems_ros.online_eval import simulate_online
 from hev_ems_ros.plant import Controls
-from hev_ems_ros.strategies.adaptive import FALLBACK, PARAMETERS, Decision, OnlineEms, derive_tuning, validate_params
+from hev_ems_ros.strategies.adaptive import (FALLBACK, PARAMETERS, Decision, OnlineEms, _FastRule, derive_tuning,
+                                             synthetic_trips, validate_params)
 from hev_ems_ros.strategies.base import StrategyResult
-from hev_ems_ros.strategies.pmp import solve_pmp
+from hev_ems_ros.strategies.pmp import ScalarPmpRule, solve_pmp
 from hev_ems_ros.vehicle import load_vehicle
 
 
@@ -51,8 +52,14 @@ def make(vehicle, model, tuning, **params):
 
 
 def test_tuning_is_derived_from_the_vehicle(vehicle, model, tuning, shared_dir):
-    assert tuning.source == "sweep"
+    assert tuning.source == "trips"
     assert 1.0 < tuning.s0 < 10.0 and tuning.sensitivity_w > 0.0
+    # the trips' stops give free energy back: their charge-sustaining s is below the steady-speed one
+    assert tuning.s0 < tuning.s0_steady
+    # G(v): one value per speed node, none negative, small at a crawl (engine seldom on), large at speed
+    g = np.asarray(tuning.gain_sensitivity_w)
+    assert g.size == len(tuning.gain_speeds_mps) >= 2 and np.all(g >= 0.0)
+    assert g[0] < 0.2 * tuning.sensitivity_w < g[-1]
     assert tuning.energy_j == pytest.approx(vehicle.battery.energy_j)
     # the stop table grows with speed and never gives back more than the kinetic energy
     soe = np.asarray(tuning.regen_soe)
@@ -63,6 +70,7 @@ def test_tuning_is_derived_from_the_vehicle(vehicle, model, tuning, shared_dir):
     other = load_vehicle(shared_dir / "vehicles" / "vehicle_insight.yaml")
     t2 = derive_tuning(other)
     assert t2.energy_j != tuning.energy_j and t2.sensitivity_w != pytest.approx(tuning.sensitivity_w, rel=0.1)
+    assert t2.s0 != pytest.approx(tuning.s0, rel=0.02)
     # a heavier body needs more energy per stop: the stop table follows the body
     heavy = replace(vehicle, body=replace(vehicle.body, mass_kg=1.3 * vehicle.body.mass_kg))
     assert derive_tuning(heavy, model).regen_soe[-1] > tuning.regen_soe[-1]
@@ -71,25 +79,69 @@ def test_tuning_is_derived_from_the_vehicle(vehicle, model, tuning, shared_dir):
 # -- the equivalence factor -------------------------------------------------------------------
 
 
+def test_synthetic_trips_are_stop_and_go():
+    trips = synthetic_trips()
+    v = trips.speed_mps
+    assert v[0] == 0.0 and v[-1] == 0.0 and v.max() == pytest.approx(130.0 / 3.6)
+    assert np.all(np.abs(np.diff(v)) <= 1.0 + 1e-9)  # at most 1 m/s^2 both ways
+    stops = np.count_nonzero((v[1:] == 0.0) & (v[:-1] > 0.0))
+    assert stops == 25  # one per cruise speed 10..130 km/h
+
+
 def test_s_moves_the_right_way_with_the_soe_error(vehicle, model, tuning):
     ems = make(vehicle, model, tuning, integral_time_s=0.0, regen_anticipation=0.0)
     ems.reset(0.5)
-    s_mid = ems.update_factor(0.5, 1.0)
-    assert s_mid == pytest.approx(ems.s0)
-    s_low = ems.update_factor(0.45, 1.0)  # SoE below target: electric energy is dearer
-    s_high = ems.update_factor(0.55, 1.0)
-    assert s_low > s_mid > s_high
-    assert s_low - s_mid == pytest.approx(ems.kp * 0.05)
-    # proportional gain from the time constant: Kp = E_max / (G tau)
-    assert ems.kp == pytest.approx(tuning.energy_j / (tuning.sensitivity_w * PARAMETERS["time_constant_s"][0]))
+    for v in (0.0, 15.0, 35.0):
+        s_mid = ems.update_factor(0.5, 1.0, v)
+        assert s_mid == pytest.approx(ems.s0)
+        s_low = ems.update_factor(0.49, 1.0, v)  # SoE below target: electric energy is dearer
+        s_high = ems.update_factor(0.51, 1.0, v)
+        assert s_low > s_mid > s_high
+        assert s_low - s_mid == pytest.approx(ems.kp_at(v) * 0.01)
+    # nominal gain from the time constant: Kp = E_max / (G tau)
+    tau = PARAMETERS["time_constant_s"][0]
+    assert ems.kp == pytest.approx(tuning.energy_j / (tuning.sensitivity_w * tau))
+
+
+def test_gain_is_scheduled_on_speed(vehicle, model, tuning):
+    ems = make(vehicle, model, tuning)
+    tau, floor = PARAMETERS["time_constant_s"][0], PARAMETERS["gain_floor_rel"][0]
+    # at each node Kp(v) = E_max / (G(v) tau), G floored: weak sensitivity (low speed) -> high gain
+    for v, g in zip(tuning.gain_speeds_mps, tuning.gain_sensitivity_w):
+        g_used = max(g, floor * tuning.sensitivity_w)
+        assert ems.kp_at(v) == pytest.approx(tuning.energy_j / (g_used * tau))
+        assert ems.kp_at(v) <= ems.kp / floor * (1 + 1e-12)
+    assert ems.kp_at(2.0) > ems.kp > ems.kp_at(130.0 / 3.6)
+    flat = make(vehicle, model, tuning, gain_schedule=False)
+    assert flat.kp_at(2.0) == flat.kp_at(30.0) == pytest.approx(ems.kp)
+
+
+def test_fast_rule_decides_exactly_as_the_scalar_rule(vehicle, model, shared_dir):
+    rng = np.random.default_rng(7)
+    vehicles = [(vehicle, model)]
+    insight = shared_dir / "vehicles" / "vehicle_insight.yaml"
+    if insight.is_file():
+        other = load_vehicle(insight)
+        vehicles.append((other, fit_convex_model(other)))
+    for veh, mdl in vehicles:
+        ref, fast = ScalarPmpRule(mdl, veh), _FastRule(mdl, veh)
+        nodes = [float(x) for x in mdl.speeds_radps]
+        for _ in range(3000):
+            w = float(rng.choice([0.0, rng.uniform(0.0, 1.05 * nodes[-1]), rng.choice(nodes)]))
+            t, s = float(rng.uniform(-150.0, 250.0)), float(rng.uniform(0.0, 6.0))
+            gear = int(rng.integers(0, veh.transmission.n_gears + 1))
+            win = None if rng.random() < 0.3 else (-float(rng.uniform(0, 3e4)), float(rng.uniform(0, 3e4)))
+            onoff = bool(rng.random() < 0.8)
+            assert fast.decide(w, t, gear, s, onoff, win) == ref.decide(w, t, gear, s, onoff, win), (w, t, gear, s)
 
 
 def test_integral_accumulates_and_anti_windup_holds(vehicle, model, tuning):
     ems = make(vehicle, model, tuning, integral_time_s=100.0, regen_anticipation=0.0, guard_band_soe=0.0)
     ems.reset(0.5)
-    s1 = ems.update_factor(0.45, 1.0)
-    s2 = ems.update_factor(0.45, 1.0)
-    assert s2 > s1  # integral acts
+    s1 = ems.update_factor(0.49, 1.0, 30.0)
+    s2 = ems.update_factor(0.49, 1.0, 30.0)
+    assert ems.s_min < s1 < s2 < ems.s_max  # integral acts
+    ems.reset(0.5)
     for _ in range(100_000):  # a persistent deficit: s saturates, the integral stops growing
         s = ems.update_factor(0.30, 1.0)
         assert ems.s_min - 1e-12 <= s <= ems.s_max + 1e-12
@@ -97,7 +149,8 @@ def test_integral_accumulates_and_anti_windup_holds(vehicle, model, tuning):
     assert abs(ems.integral) <= ems.s_max - ems.s_min + 1e-12
     wound = ems.integral
     # conditional integration: clamped at s_max with e > 0, the integral did not wind beyond what it needed
-    assert 0.0 < wound <= ems.s_max - ems.s0 - ems.kp * 0.2 + ems.ki * 0.2 + 1e-9
+    kp0 = ems.kp_at(0.0)  # update_factor was called at standstill
+    assert 0.0 < wound <= ems.s_max - ems.s0 - kp0 * 0.2 + kp0 / 100.0 * 0.2 + 1e-9
     # when the error reverses, s leaves the bound at once (no wound-up integral holding it there)
     s_back = ems.update_factor(0.60, 1.0)
     assert s_back < ems.s_max

@@ -14,7 +14,8 @@ from hev_ems_ros.cycles import compute_demand, load_cycle
 from hev_ems_ros.errors import InfeasibleError, SolverError, UserError
 from hev_ems_ros.evaluate import evaluate
 from hev_ems_ros.plant import torque_tolerance_nm
-from hev_ems_ros.strategies.convex import SLACK_TOLERANCE_W, compare_equivalence_factor, solve_convex, step_data
+from hev_ems_ros.strategies.convex import (PLANT_WINDOW_MARGIN, SLACK_TOLERANCE_W, compare_equivalence_factor,
+                                           plant_battery_window, solve_convex, step_data)
 from hev_ems_ros.vehicle import load_vehicle
 
 INSIGHT = Path(__file__).parents[1] / ".." / "shared" / "vehicles" / "vehicle_insight.yaml"
@@ -52,6 +53,8 @@ def test_nedc_optimal_tight_and_on_target(solutions, case):
     info = res.info
     assert res.method == "cvx" and res.engine_onoff == (case == "onoff")
     assert info["status"] == "optimal"
+    assert info["passes"] == 1 and info["battery_window"] == "frozen"  # no plant-window pass on NEDC (speed)
+    assert info["plant_window_violations_first_pass"] == 0 and info["plant_battery_limit_steps"] == 0
     assert info["soe_final_model"] == pytest.approx(0.5, abs=1e-7)
     assert info["slack_machine_w_max"] < SLACK_TOLERANCE_W and info["slack_battery_w_max"] < SLACK_TOLERANCE_W
     assert info["slack_machine_w_loose_steps"] == [] and info["slack_battery_w_loose_steps"] == []
@@ -224,3 +227,92 @@ def test_s_out_equals_pmp_equivalence_factor(insight, onoff, fit):
     model_fuel_pmp = float(np.sum(data.fuel_power_w(ti) * demand.dt_s)) / model.fuel_lhv_j_per_g
     assert res.info["objective_fuel_g"] <= model_fuel_pmp * (1 + 1e-6)
     assert model_fuel_pmp == pytest.approx(res.info["objective_fuel_g"], rel=2e-4)
+
+
+# -- the plant-window pass ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def motorway(insight):
+    """Insight, ARTEMIS motorway 130, engine always on: the frozen battery (mean R, OCV at 0.5) lets the
+    program ask ~7.86 kW where the plant's R_dis(SoE) allows ~7.2-7.6 kW (measured: 16 unmet steps)."""
+    vehicle, _, model = insight
+    demand = compute_demand(load_cycle("artemis_motorway_130"), vehicle)
+    return (vehicle, demand, model, solve_convex(vehicle, demand, 0.5, None, model, respect_plant_battery=False),
+            solve_convex(vehicle, demand, 0.5, None, model))
+
+
+def test_plant_window_pass_makes_the_plant_feasible(motorway):
+    vehicle, demand, model, frozen, res = motorway
+    bad, _ = evaluate(vehicle, demand, frozen.controls, 0.5)
+    assert not bad.feasible and bad.unmet_steps >= 5  # the problem the pass solves (measured 16)
+    assert frozen.info["passes"] == 1 and frozen.info["battery_window"] == "frozen"
+    info = res.info
+    assert info["passes"] == 2 and info["battery_window"] == "frozen + plant (2 passes)"
+    assert info["plant_window_violations_first_pass"] >= bad.unmet_steps
+    assert 0 < info["plant_window_tightened_steps"] <= demand.steps
+    assert info["plant_battery_limit_steps"] == 0
+    score, plant = evaluate(vehicle, demand, res.controls, 0.5)
+    assert score.feasible and score.unmet_steps == 0 and score.saturated_time_s == 0.0
+    # still the optimum of a convex program: on target, relaxations tight, one costate (no SoE bound active)
+    assert info["status"] == "optimal" and info["soe_final_model"] == pytest.approx(0.5, abs=1e-7)
+    assert info["slack_machine_w_loose_steps"] == [] and info["slack_battery_w_loose_steps"] == []
+    assert info["s_out_max"] - info["s_out_min"] < 1e-5 * info["s_out_median"]
+    assert info["s_out_median"] == pytest.approx(frozen.info["s_out_median"], rel=0.02)
+    # and the price is small: a few steps lose ~1-2 % of their battery power (measured +0.05 % fuel)
+    assert score.fuel_g == pytest.approx(bad.fuel_g, rel=0.005)
+    assert info["objective_fuel_g"] >= frozen.info["objective_fuel_g"] * (1 - 1e-6)
+
+
+def test_plant_battery_window_bounds(motorway):
+    """The tightened torque bounds keep the fitted P_e + P_aux inside the plant's window less the margin,
+    never forbid T_e = 0 or the least torque that meets the demand, and flag exactly the violating steps."""
+    vehicle, demand, model, frozen, _ = motorway
+    data = step_data(vehicle, demand, np.ones(demand.steps, bool), model)
+    soe = np.concatenate([[0.5], frozen.info["per_step"]["soe_model"]])[:-1]
+    te = frozen.controls.motor_torque_nm
+    violated, tight, tightened = plant_battery_window(vehicle, data, te, soe)
+    p_lo, p_hi = vehicle.battery.power_limits_w(soe)
+    pa = vehicle.accessory_power_w
+    pb = vehicle.machine.electric_power_w(data.k_em * demand.shaft_speed_radps, te) + pa
+    moving = data.machine_torque_max_nm > data.machine_torque_min_nm
+    np.testing.assert_array_equal(violated, moving & ((pb > p_hi + 1e-3) | (pb < p_lo - 1e-3)))
+    assert violated.sum() >= 5 and np.all(tightened[violated])
+    assert np.all(tight.machine_torque_max_nm <= data.machine_torque_max_nm)
+    assert np.all(tight.machine_torque_min_nm >= data.machine_torque_min_nm)
+    assert np.all(tight.machine_torque_min_nm <= 0.0) and np.all(tight.machine_torque_max_nm >= 0.0)
+    te_need = (demand.shaft_torque_nm - data.drives * data.engine_torque_max_nm) / data.k_em
+    assert np.all(tight.machine_torque_max_nm >= np.minimum(te_need, data.machine_torque_max_nm) - 1e-9)
+    # where the bound was cut, the fit at the bound sits on the plant's limit less the margin (or inside)
+    cut = tight.machine_torque_max_nm < data.machine_torque_max_nm - 1e-9
+    cut &= tight.machine_torque_max_nm > np.maximum(te_need, 0.0) + 1e-9
+    assert cut.sum() > 100
+    p_fit = data.elec_power_w(tight.machine_torque_max_nm) + pa
+    assert np.all(p_fit[cut] <= p_hi[cut] * (1 - PLANT_WINDOW_MARGIN) + 1e-6)
+    assert np.all(p_fit[cut] >= p_hi[cut] * (1 - PLANT_WINDOW_MARGIN) - 200.0)  # the fit error term only
+    cut_lo = tight.machine_torque_min_nm > data.machine_torque_min_nm + 1e-9
+    p_fit_lo = data.elec_power_w(tight.machine_torque_min_nm) + pa
+    # (the Insight's machine cannot reach the plant's charge limit here: no lower bound is cut on this cycle)
+    assert np.all(p_fit_lo[cut_lo] >= p_lo[cut_lo] * (1 - PLANT_WINDOW_MARGIN) - 1e-6)
+
+
+def test_plant_window_pass_on_the_charge_side(insight):
+    """A pack whose charge limit falls with SoE (module V_max 8.2 V: -4.6 kW at SoE 0.4, -3.9 kW at 0.6):
+    the frozen battery lets regeneration and load-point shifting exceed it (the plant saturates, flagged);
+    the pass tightens the lower machine torque bounds, and the relaxations stay tight."""
+    from hev_ems_ros.plant import BATTERY_LIMIT
+
+    vehicle, demand, _ = insight
+    bat = vehicle.battery
+    weak = replace(vehicle, battery=replace(bat, module_voltage_limits_v=(bat.module_voltage_limits_v[0], 8.2)))
+    model = fit_convex_model(weak)
+    frozen = solve_convex(weak, demand, 0.5, None, model, respect_plant_battery=False)
+    res = solve_convex(weak, demand, 0.5, None, model)
+    flags0 = evaluate(weak, demand, frozen.controls, 0.5)[1].flags
+    score, plant = evaluate(weak, demand, res.controls, 0.5)
+    assert np.count_nonzero(flags0 & BATTERY_LIMIT) >= 5  # measured 26
+    assert res.info["passes"] == 2 and res.info["plant_window_violations_first_pass"] >= 5
+    assert res.info["plant_battery_limit_steps"] == 0
+    assert np.count_nonzero(plant.flags & BATTERY_LIMIT) == 0 and score.feasible
+    assert res.info["slack_machine_w_loose_steps"] == [] and res.info["slack_battery_w_loose_steps"] == []
+    assert res.info["soe_final_model"] == pytest.approx(0.5, abs=1e-7)

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from hev_ems_ros.errors import UserError
-from hev_ems_ros.plant import (AUX_SHED, BATTERY_LIMIT, BRAKE_ADDED, ENGINE_TORQUE, GEAR_ERROR, MOTOR_TORQUE,
+from hev_ems_ros.plant import (AUX_SHED, BATTERY_LIMIT, BRAKE_ADDED, BRAKE_CLIPPED, ENGINE_TORQUE, GEAR_ERROR, MOTOR_TORQUE,
                                SOE_LIMIT, UNMET_DEMAND, Controls, Plant, battery_current_a, flag_names,
                                torque_tolerance_nm)
 from hev_ems_ros.vehicle.maps import Curve, Grid
@@ -420,9 +420,9 @@ def test_shaft_balance_met_unmet_excess():
     # friction braking commanded: applied as given
     r, flags = run1(veh, 200.0, -30.0, False, 0.0, -20.0, tb=-10.0)
     assert flags == 0 and r.brake_torque_nm[0] == -10.0
-    # a positive brake command is clipped to 0
+    # a positive brake command is clipped to 0 and flagged
     r, flags = run1(veh, 200.0, -30.0, False, 0.0, -20.0, tb=5.0)
-    assert r.brake_torque_nm[0] == pytest.approx(-10.0) and flags == BRAKE_ADDED
+    assert r.brake_torque_nm[0] == pytest.approx(-10.0) and flags == BRAKE_ADDED | BRAKE_CLIPPED
 
 
 def test_shaft_balance_with_speed_ratio():

@@ -89,7 +89,7 @@ def _cell(text: str) -> str:
 
 def _outcome_cell(test: dict) -> str:
     outcome = test["outcome"]
-    word = {"passed": "passed", "failed": "**FAILED**", "skipped": "skipped", "xfailed": "xfailed"}.get(outcome, outcome)
+    word = {"failed": "**FAILED**"}.get(outcome, outcome)
     reason = test.get("reason") or ""
     return f"{word}: {_cell(reason)}" if reason else word
 
@@ -127,12 +127,16 @@ def _versions() -> str:
 
 
 def _commit() -> str:
+    """``abc1234``, ``abc1234 with uncommitted changes``, or "" outside git."""
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
-                              text=True, timeout=10).stdout.strip()
+        def git(*args: str) -> str:
+            return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True, timeout=10).stdout.strip()
+
+        head = git("rev-parse", "--short", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
     except (OSError, subprocess.SubprocessError):
         return ""
-    return head
+    return f"`{head}` with uncommitted changes" if head and dirty else (f"`{head}`" if head else "")
 
 
 def render(report: dict, command: str, wall_s: float, when: dt.datetime, examples: int | None = None) -> str:
@@ -150,7 +154,7 @@ def render(report: dict, command: str, wall_s: float, when: dt.datetime, example
         "whether the code under test gave that handling. Fuzzing rows (hypothesis) stand for many "
         "generated inputs; they pass only when every input was handled as stated.",
         "",
-        f"- Generated: {when:%Y-%m-%d %H:%M} UTC" + (f", commit `{commit}` (plus the work tree)" if commit else ""),
+        f"- Generated: {when:%Y-%m-%d %H:%M} UTC" + (f", commit {commit}" if commit else ""),
         f"- Command: `{command}`, which runs `pytest {SUITE}` ({wall_s:.1f} s)",
         f"- Environment: {_versions()}; {fuzz}",
         f"- **Summary: {summary_line(tests)}** ({len(tests)} cases)",

@@ -2,22 +2,31 @@
 measured SoE (A-ECMS style). Design, defaults and their justification: ``docs/ONLINE_EMS.md``.
 
 Modes
-- ``adaptive`` (default): s_k = guard(clamp(s0 + Kp e_k + I_k, s_min, s_max), SoE_k), e_k = SoE_target - SoE_k,
-  I_k+1 = I_k + Kp / T_i e_k dt_k (kept in units of s, so a gain change does not make s jump), with
-  conditional integration (no integration while s is clamped and e pushes it further) and |I| <=
-  s_max - s_min. The decision is then ``ScalarPmpRule.decide`` at s_k with the plant's battery power
-  window at the measured SoE (less a margin).
+- ``adaptive`` (default): s_k = guard(clamp(s0 + Kp(v_k) e_k + I_k, s_min, s_max), SoE_k),
+  e_k = target(v_k) - SoE_k, I_k+1 = I_k + Kp(v_k) / T_i e_k dt_k (kept in units of s, so a gain
+  change does not make s jump), with conditional integration (no integration while s is clamped and
+  e pushes it further) and |I| <= s_max - s_min. target(v) = SoE_target - c R(v): lowered at speed by
+  the SoE a stop would regain. The decision is then the PMP rule (``ScalarPmpRule``, here its faster
+  bit-identical ``_FastRule``) at s_k with the plant's battery power window at the measured SoE
+  (less a margin).
 - ``fixed``: the same rule at a constant s (``s_fixed``, default s0), no SoE guard.
 - ``plan``: the controls of an offline plan (a StrategyResult or Controls), by step index.
 
 Only the current step's message and the core's own memory are used: no future demand, no cycle name.
 
 Vehicle-derived tuning (``derive_tuning``), no constants that belong to one vehicle and no drive cycle:
-- s0: the charge-sustaining s of the lossless PMP rule on a synthetic sweep of steady speeds (10 to
-  130 km/h in 5 km/h steps, road load of the vehicle's own body, gears by the default shift rule).
-- G = -dP_batt/ds: secant of the sweep's mean battery power over s0 (1 +/- 10 %), in W per unit s.
-- Kp = E_max / (G tau) (tau = ``time_constant_s``): the linearised SoE loop dSoE/dt = -P_batt / E_max
-  then has the time constant tau whatever the vehicle.
+- synthetic stop-and-go trips (``synthetic_trips``): for each cruise speed 10..130 km/h (5 km/h
+  steps) accelerate from rest, cruise 30 s, brake to rest at 1 m/s^2, stand 10 s; road load of the
+  vehicle's own body, gears by its shift rule (``compute_demand``).
+- s0: the charge-sustaining s of the lossless PMP rule on those trips (regeneration included, so
+  s0 is lower than the steady-speed sweep's ``s0_steady``, kept as a cross-check).
+- G(v) = -dP_batt/ds: least-squares slope of the battery power over s in s0 (1 +/- 20 %), averaged
+  over the trips' steps near each speed node (0..130 km/h, 10 km/h, hat weights); the nominal G is
+  the same slope over all the steps.
+- Kp(v) = E_max / (max(G(v), floor) tau) (tau = ``time_constant_s``, floor = ``gain_floor_rel`` x
+  nominal G): the linearised SoE loop dSoE/dt = -P_batt / E_max then has the time constant tau at
+  every speed, whatever the vehicle (``gain_schedule`` false: one gain, the nominal G's).
+- R(v) (``regen_table``): the SoE a synthetic 1 m/s^2 stop from speed v regains.
 
 Status: ``SATURATED`` when the decision sits on a component or battery limit (machine torque limit,
 battery power window, engine full load, regeneration cut by a limit so the friction brake takes part,
@@ -34,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from ..convex_model import ConvexModel, fit_convex_model
-from ..cycles import _shaft_torque, default_shift_rule
+from ..cycles import Cycle, _shaft_torque, compute_demand, default_shift_rule
 from ..errors import SolverError, UserError
 from ..plant import Controls, _ScalarPack
 from ..vehicle.maps import interp_scalar
@@ -45,8 +54,14 @@ from .pmp import ScalarPmpRule, _SoeModel, decide_steps, prepare_steps, solve_eq
 MODES = ("adaptive", "fixed", "plan")
 OK, SATURATED, FALLBACK = "OK", "SATURATED", "FALLBACK"
 KMH = 1.0 / 3.6
-SWEEP_SPEEDS_KMH = tuple(range(10, 131, 5))  # synthetic steady-speed sweep for s0 and G
-SENSITIVITY_STEP = 0.10  # relative half-width of the secant for G
+SWEEP_SPEEDS_KMH = tuple(range(10, 131, 5))  # cruise speeds of the synthetic trips (and the steady cross-check)
+TRIP_ACCEL_MPS2 = 1.0  # synthetic trips: acceleration from rest ...
+TRIP_ACCEL_KNEE_KMH = 50.0  # ... falling as 1/v above this speed (constant power)
+TRIP_CRUISE_S = 30  # cruise at each speed
+TRIP_STOP_S = 10  # standstill after each stop
+SENSITIVITY_SPAN = 0.20  # G = least-squares slope of P_batt(s) over s0 (1 +/- this) ...
+SENSITIVITY_POINTS = 17  # ... on this many values of s
+GAIN_SPEEDS_KMH = tuple(range(0, 131, 10))  # nodes of the speed-scheduled sensitivity G(v)
 REGEN_SPEEDS_KMH = tuple(range(0, 161, 10))  # synthetic stops for the speed-dependent SoE target
 REGEN_DECEL_MPS2 = 1.0
 NEAR_LIMIT = 0.8  # the true machine map is checked when the fitted battery power is beyond this share of a limit
@@ -69,26 +84,33 @@ class Decision:
 class Tuning:
     """What the defaults derive from the vehicle: s0, the sensitivity G and E_max."""
 
-    s0: float  # charge-sustaining s of the synthetic sweep
+    s0: float  # charge-sustaining s of the synthetic stop-and-go trips
     s0_marginal: float  # cross-check: median marginal fuel power per marginal electric power on the sweep
-    sensitivity_w: float  # G = -dP_batt/ds on the sweep, W per unit s (> 0)
+    sensitivity_w: float  # G = -dP_batt/ds over all the trips' steps, W per unit s (> 0): the nominal gain
     energy_j: float
-    sweep_steps: int
-    source: str  # "sweep" or "marginal" (when the sweep has no charge-sustaining s)
+    sweep_steps: int  # steps of the synthetic trips used
+    source: str  # "trips" or "marginal" (when the trips have no charge-sustaining s)
     regen_speeds_mps: tuple[float, ...] = (0.0,)  # recoverable braking energy vs vehicle speed (synthetic stops)
     regen_soe: tuple[float, ...] = (0.0,)  # SoE that a stop from that speed gives back (lossless battery)
+    s0_steady: float = float("nan")  # cross-check: charge-sustaining s of the steady-speed sweep (no stops)
+    gain_speeds_mps: tuple[float, ...] = ()  # nodes of G(v); empty: no schedule (G = sensitivity_w)
+    gain_sensitivity_w: tuple[float, ...] = ()  # G(v) = -dP_batt/ds of the trips' steps near each node, W
 
 
 # name -> (default, description, (min, max)); defaults justified in docs/ONLINE_EMS.md
 PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
     "soe_target": (0.0, "SoE the adaptation holds; 0: the SoE at reset (the run's start)", (0.0, 1.0)),
-    "s0": (0.0, ("nominal equivalence factor; 0: derived from the vehicle (charge-sustaining s of a "
-                 "synthetic steady-speed sweep)"), (0.0, S_ABS_MAX)),
+    "s0": (0.0, ("nominal equivalence factor; 0: derived from the vehicle (charge-sustaining s of "
+                 "synthetic stop-and-go trips)"), (0.0, S_ABS_MAX)),
     "s_fixed": (0.0, "equivalence factor of strategy fixed; 0: s0", (0.0, S_ABS_MAX)),
-    "time_constant_s": (60.0, ("closed-loop time constant of the proportional SoE feedback, s "
-                               "(Kp = E_max / (G tau), G = -dP_batt/ds of the sweep)"), (1.0, 1e6)),
-    "integral_time_s": (10000.0, "integral time T_i of the SoE feedback, s (Ki = Kp / T_i); 0: no integral",
+    "time_constant_s": (40.0, ("closed-loop time constant of the proportional SoE feedback, s "
+                               "(Kp(v) = E_max / (G(v) tau), G = -dP_batt/ds of synthetic trips)"), (1.0, 1e6)),
+    "integral_time_s": (10000.0, "integral time T_i of the SoE feedback, s (Ki = Kp(v) / T_i); 0: no integral",
                         (0.0, 1e7)),
+    "gain_schedule": (True, ("schedule the gain on the vehicle speed, Kp(v) = E_max / (G(v) tau) "
+                             "(false: one gain from the trips' mean G)"), None),
+    "gain_floor_rel": (0.25, ("lowest G(v) used for the gain, relative to the trips' mean G (caps Kp(v) "
+                              "at 1 / this times the nominal gain)"), (0.01, 1.0)),
     "s_min_rel": (0.7, "lower bound of the adapted s, relative to s0", (0.0, 1.0)),
     "s_max_rel": (1.5, "upper bound of the adapted s, relative to s0", (1.0, 10.0)),
     "guard_band_soe": (0.05, "width of the SoE guard band inside each SoE limit", (0.0, 0.5)),
@@ -154,9 +176,35 @@ def synthetic_sweep(vehicle: Vehicle, speeds_kmh=SWEEP_SPEEDS_KMH):
     return w0 * ratio, _shaft_torque(t0, eta, ratio), gear
 
 
+def synthetic_trips(vehicle: Vehicle | None = None, speeds_kmh=SWEEP_SPEEDS_KMH) -> Cycle:
+    """Synthetic stop-and-go (no drive cycle): for each cruise speed V of ``speeds_kmh``, accelerate from
+    rest at ``TRIP_ACCEL_MPS2`` (falling as 1/v above ``TRIP_ACCEL_KNEE_KMH``: constant power), cruise
+    ``TRIP_CRUISE_S`` at V, brake to rest at ``REGEN_DECEL_MPS2``, stand ``TRIP_STOP_S``; 1 s steps.
+    The same pattern for every vehicle (``vehicle`` is not used; the demand comes from ``compute_demand``)."""
+    v = [0.0]
+    knee = TRIP_ACCEL_KNEE_KMH * KMH
+    for v_top in (float(x) * KMH for x in speeds_kmh):
+        while v[-1] < v_top - 1e-9:
+            v.append(min(v[-1] + TRIP_ACCEL_MPS2 * min(1.0, knee / max(v[-1], 1e-9)), v_top))
+        v += [v_top] * TRIP_CRUISE_S
+        while v[-1] > 0.0:
+            v.append(max(v[-1] - REGEN_DECEL_MPS2, 0.0))
+        v += [0.0] * TRIP_STOP_S
+    speed = np.asarray(v, dtype=float)
+    return Cycle("synthetic stop-and-go", np.arange(speed.size, dtype=float), speed, None, "synthetic (adaptive.py)")
+
+
+def _charge_sustaining_s(model: ConvexModel, st, n: int) -> float:
+    dt = np.ones(n)
+    sm = _SoeModel(st, dt, model.energy_j, 0.5, True, False)
+    ef, _ = solve_equivalence_factor(st, sm, 0.5, np.arange(n, dtype=float), dt)
+    return float(ef.s)
+
+
 def derive_tuning(vehicle: Vehicle, model: ConvexModel | None = None) -> Tuning:
-    """s0 and G from the vehicle's maps, body and gearing (module docstring)."""
+    """s0, the speed-scheduled sensitivity G(v) and the stop table from the vehicle (module docstring)."""
     model = model or fit_convex_model(vehicle)
+    # cross-checks: the steady-speed sweep's s and the marginal ratio at the engine-only point
     w, t, gear = synthetic_sweep(vehicle)
     st = prepare_steps(model, w, t, gear, vehicle)
     keep = st.on_ok & st.traction
@@ -165,34 +213,47 @@ def derive_tuning(vehicle: Vehicle, model: ConvexModel | None = None) -> Tuning:
                         "steady speed at 10-130 km/h (give s0 explicitly)")
     w, t, gear = w[keep], t[keep], gear[keep]
     st = prepare_steps(model, w, t, gear, vehicle)
-    n = int(w.size)
-    # cross-check (and fallback): marginal fuel power per marginal electric power at the engine-only point
     _, a1, a2, _, b1, _ = model.coefficients(w)
     k = model.speed_ratio_to_engine
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = k * (a1 + 2.0 * a2 * t) / b1
     ratio = ratio[np.isfinite(ratio) & (ratio > 0.0)]
     s_marg = float(np.median(ratio)) if ratio.size else 2.5
-    dt = np.ones(n)
-    source = "sweep"
     try:
-        sm = _SoeModel(st, dt, model.energy_j, 0.5, True, False)
-        ef, _ = solve_equivalence_factor(st, sm, 0.5, np.arange(n, dtype=float), dt)
-        s0 = float(ef.s)
+        s_steady = _charge_sustaining_s(model, st, int(w.size))
+    except (UserError, SolverError):
+        s_steady = float("nan")
+    # s0 and G(v): the synthetic stop-and-go trips (steps the powertrain cannot drive are left out)
+    d = compute_demand(synthetic_trips(vehicle), vehicle)
+    st = prepare_steps(model, d.shaft_speed_radps, d.shaft_torque_nm, d.gear, vehicle)
+    ok = ~(st.traction & ~st.on_ok)
+    speed = d.speed_mps[ok]
+    st = prepare_steps(model, d.shaft_speed_radps[ok], d.shaft_torque_nm[ok], d.gear[ok], vehicle)
+    n = int(speed.size)
+    source = "trips"
+    try:
+        s0 = _charge_sustaining_s(model, st, n)
     except (UserError, SolverError):
         s0, source = s_marg, "marginal"
     if not (math.isfinite(s0) and s0 > 0.0):
         s0, source = s_marg, "marginal"
-
-    def mean_p(s: float) -> float:
-        return float(np.mean(decide_steps(st, s, True)[4]))
-
-    h = SENSITIVITY_STEP
-    g = (mean_p(s0 * (1.0 - h)) - mean_p(s0 * (1.0 + h))) / (2.0 * h * s0)
+    # G = -dP_batt/ds: least-squares slope over s0 (1 +/- SENSITIVITY_SPAN), per speed node (hat weights)
+    s_grid = s0 * np.linspace(1.0 - SENSITIVITY_SPAN, 1.0 + SENSITIVITY_SPAN, SENSITIVITY_POINTS)
+    p = np.array([decide_steps(st, float(s), True)[4] for s in s_grid])  # (s, steps)
+    x = s_grid - s_grid.mean()
+    nodes = np.asarray(GAIN_SPEEDS_KMH, dtype=float) * KMH
+    width = float(nodes[1] - nodes[0])
+    hat = np.maximum(0.0, 1.0 - np.abs(speed[None, :] - nodes[:, None]) / width)  # (nodes, steps)
+    p_node = (p @ hat.T) / np.maximum(hat.sum(axis=1), 1e-12)
+    g_node = -(x @ (p_node - p_node.mean(axis=0))) / (x @ x)
+    g_mean = float(-(x @ (p.mean(axis=1) - p.mean())) / (x @ x))
     p_floor = 0.01 * abs(model.ocv_v * model.i_min_a)  # 1 % of the charge power per unit s
+    g_mean = max(g_mean, p_floor, 1.0)
     speeds, regen = regen_table(vehicle, model)
-    return Tuning(s0=s0, s0_marginal=s_marg, sensitivity_w=max(g, p_floor, 1.0), energy_j=float(model.energy_j),
-                  sweep_steps=n, source=source, regen_speeds_mps=speeds, regen_soe=regen)
+    return Tuning(s0=s0, s0_marginal=s_marg, sensitivity_w=g_mean, energy_j=float(model.energy_j),
+                  sweep_steps=n, source=source, regen_speeds_mps=speeds, regen_soe=regen, s0_steady=s_steady,
+                  gain_speeds_mps=tuple(float(v) for v in nodes),
+                  gain_sensitivity_w=tuple(max(float(g), 0.0) for g in g_node))
 
 
 def regen_table(vehicle: Vehicle, model: ConvexModel, speeds_kmh=REGEN_SPEEDS_KMH,
@@ -223,6 +284,142 @@ def regen_table(vehicle: Vehicle, model: ConvexModel, speeds_kmh=REGEN_SPEEDS_KM
 # ---------------------------------------------------------------------------------------------
 
 
+def _memo1(f):
+    """f with a one-entry cache (same argument as the last call: the last result)."""
+    last = [math.nan, 0.0]
+
+    def g(x: float) -> float:
+        if x == last[0]:
+            return last[1]
+        y = f(x)
+        last[0], last[1] = x, y
+        return y
+
+    return g
+
+
+class _FastRule(ScalarPmpRule):
+    """``ScalarPmpRule`` with the piecewise rule's interpolation done once per step (one bisection, slopes
+    precomputed): the same operations on the same numbers, so the same decisions bit for bit (a test
+    pins it to ``ScalarPmpRule.decide``), in about half the time."""
+
+    def __init__(self, model: ConvexModel, vehicle: Vehicle | None = None) -> None:
+        super().__init__(model, vehicle)
+        xs = self.sp
+        dx = [xs[i + 1] - xs[i] for i in range(len(xs) - 1)]
+
+        def table(ys):  # (values, slopes) with np.interp's slope (y[i+1] - y[i]) / (x[i+1] - x[i])
+            return ys, [(ys[i + 1] - ys[i]) / dx[i] for i in range(len(dx))]
+
+        self._ft = [[table(c) for c in pc] for pc in self.fpieces]
+        self._et = [[table(c) for c in pc] for pc in self.epieces]
+        # one-entry memo of the limit curves: the status checks ask again for the same speed
+        self._m_lo, self._m_hi, self._t_eng = _memo1(self._m_lo), _memo1(self._m_hi), _memo1(self._t_eng)
+
+    def _locate(self, x: float) -> tuple[int, float]:
+        """(i, x - xs[i]) of the cell holding x; i = -1 / -2 below / above the grid (clipped)."""
+        xs = self.sp
+        if x <= xs[0]:
+            return -1, 0.0
+        if x >= xs[-1]:
+            return -2, 0.0
+        i = bisect_right(xs, x) - 1
+        return i, x - xs[i]
+
+    @staticmethod
+    def _at(tab, i: int, u: float) -> float:
+        ys, sl = tab
+        if i == -1:
+            return ys[0]
+        if i == -2:
+            return ys[-1]
+        return sl[i] * u + ys[i]
+
+    def electric_power_fit(self, w: float, te: float) -> float:
+        """The model's P_e at machine torque te, shaft speed w (max of the electric pieces)."""
+        i, u = self._locate(w)
+        at = self._at
+        return self._pmax([(at(c0, i, u), at(c1, i, u), at(c2, i, u)) for c0, c1, c2 in self._et], te)
+
+    def _decide_multi(self, w: float, t_dem: float, gear: int, s: float, engine_onoff: bool, p_lo: float,
+                      p_hi: float) -> tuple[bool, float, float, float]:
+        if len(self._ft) != 2 or len(self._et) != 2:
+            return super()._decide_multi(w, t_dem, gear, s, engine_onoff, p_lo, p_hi)
+        k, pa = self.k, self.p_aux
+        i, u = self._locate(w)
+        at = self._at
+        can_drive = gear > 0 and 0.0 < w <= self.w_max
+        (ta0, ta1, ta2), (tb0, tb1, tb2) = self._ft
+        (ua0, ua1, ua2), (ub0, ub1, ub2) = self._et
+        fa0 = at(ta0, i, u) if can_drive else self.fc0_idle[0]
+        fb0 = at(tb0, i, u) if can_drive else self.fc0_idle[1]
+        fa1, fa2, fb1, fb2 = at(ta1, i, u), at(ta2, i, u), at(tb1, i, u), at(tb2, i, u)
+        ea0, ea1, ea2 = at(ua0, i, u), at(ua1, i, u), at(ua2, i, u)
+        eb0, eb1, eb2 = at(ub0, i, u), at(ub1, i, u), at(ub2, i, u)
+        w_e = k * w
+        if w_e > self.wm_max:
+            m_lo = m_hi = 0.0
+        else:
+            m_lo, m_hi = min(self._m_lo(w_e), 0.0), max(self._m_hi(w_e), 0.0)
+        if can_drive:
+            ti_max = max(self._t_eng(min(max(w, self.w_idle), self.w_max)) if self._vehicle else self._t_eng(w), 0.0)
+        else:
+            ti_max = 0.0
+        a0 = fa0 if fa0 >= fb0 else fb0  # max(c[0] for c in fp): the first of equal values
+        bat_lo, bat_hi = self._piece_bounds(ea0, ea1, ea2, p_lo, p_hi)
+        lo_j, hi_j = self._piece_bounds(eb0, eb1, eb2, p_lo, p_hi)
+        bat_lo, bat_hi = min(bat_lo, lo_j), min(bat_hi, hi_j)
+        e_lo, e_hi = max(m_lo, bat_lo), min(m_hi, bat_hi)
+        te_full = t_dem / k
+        standstill = w <= 0.0 or gear <= 0
+        if standstill or t_dem < 0.0:
+            on = (not engine_onoff) or a0 <= 0.0
+            te = 0.0 if standstill else min(max(te_full, e_lo), 0.0)
+            return on, 0.0, te, min(t_dem - k * te, 0.0)
+        tol = 1e-9 * max(1.0, abs(te_full))
+        off_ok = e_lo - tol <= te_full <= e_hi + tol
+        te_off = min(max(te_full, e_lo), e_hi)
+        lo = max(e_lo, (t_dem - ti_max) / k)
+        hi = min(e_hi, te_full)
+        if lo > hi + tol:  # beyond engine + machine + battery
+            hi = min(e_hi, te_full)
+            lo = hi
+        else:
+            lo = min(lo, hi)
+        inf = math.inf
+        cands = []
+        for c1, c2 in ((fa1, fa2), (fb1, fb2)):  # Eq. 28 of every (fuel, electric) pair, clipped
+            n0, d0 = 2.0 * k * c2 * t_dem + k * c1, k * k * c2
+            for b1, b2 in ((ea1, ea2), (eb1, eb2)):
+                num, den = n0 - s * b1, 2.0 * (d0 + s * b2)
+                te = num / den if den > 0.0 else (inf if num >= 0.0 else -inf)
+                cands.append(min(max(te, lo), hi))
+        bps = [lo, hi, 0.0]  # breakpoints: ends, T_e = 0, piece crossings
+        for r in self._roots_scalar(fa2 - fb2, fa1 - fb1, fa0 - fb0):
+            bps.append(lo if r != r else (t_dem - r) / k)
+        for r in self._roots_scalar(ea2 - eb2, ea1 - eb1, ea0 - eb0):
+            bps.append(lo if r != r else r)
+        for bp in bps:
+            cands.append(min(max(bp, lo), hi))
+        best_h, te_on = inf, lo
+        for te in cands:
+            ti = min(t_dem - k * te, ti_max)
+            hf, hg = fa0 + ti * (fa1 + fa2 * ti), fb0 + ti * (fb1 + fb2 * ti)
+            he, hm = ea0 + te * (ea1 + ea2 * te), eb0 + te * (eb1 + eb2 * te)
+            h = (hg if hg > hf else hf) + s * ((hm if hm > he else he) + pa)
+            if h < best_h:
+                best_h, te_on = h, te
+        ti_on = min(t_dem - k * te_on, ti_max)
+        if engine_onoff and off_ok:
+            hf, hg = fa0 + ti_on * (fa1 + fa2 * ti_on), fb0 + ti_on * (fb1 + fb2 * ti_on)
+            he, hm = ea0 + te_on * (ea1 + ea2 * te_on), eb0 + te_on * (eb1 + eb2 * te_on)
+            h_on = (hg if hg > hf else hf) + s * ((hm if hm > he else he) + pa)
+            he, hm = ea0 + te_off * (ea1 + ea2 * te_off), eb0 + te_off * (eb1 + eb2 * te_off)
+            if h_on > s * ((hm if hm > he else he) + pa):
+                return False, 0.0, te_off, 0.0
+        return True, ti_on, te_on, 0.0
+
+
 def _finite(*values: float) -> bool:
     try:
         return all(math.isfinite(float(v)) for v in values)
@@ -248,7 +445,7 @@ class OnlineEms:
         self.mode = mode
         self.model = model or fit_convex_model(vehicle)
         self.tuning = tuning or derive_tuning(vehicle, self.model)
-        self.rule = ScalarPmpRule(self.model, vehicle)
+        self.rule = _FastRule(self.model, vehicle)
         self._pack = _ScalarPack(vehicle.battery)
         self._k = float(vehicle.machine.speed_ratio_to_engine)
         self._n_gears = vehicle.transmission.n_gears
@@ -293,9 +490,18 @@ class OnlineEms:
         self.s_min = float(p["s_min_rel"]) * self.s0
         self.s_max = float(p["s_max_rel"]) * self.s0
         self.s_fixed = float(p["s_fixed"]) or self.s0
-        self.kp = self.tuning.energy_j / (self.tuning.sensitivity_w * float(p["time_constant_s"]))
+        tau = float(p["time_constant_s"])
+        e_j, g_nom = self.tuning.energy_j, self.tuning.sensitivity_w
+        self.kp = e_j / (g_nom * tau)  # nominal gain (the trips' mean G)
         ti = float(p["integral_time_s"])
         self.ki = self.kp / ti if ti > 0.0 else 0.0
+        self._inv_ti = 1.0 / ti if ti > 0.0 else 0.0
+        g_floor = float(p["gain_floor_rel"]) * g_nom
+        if bool(p["gain_schedule"]) and len(self.tuning.gain_speeds_mps) >= 2:
+            self._kp_v = [float(v) for v in self.tuning.gain_speeds_mps]
+            self._kp_y = [e_j / (max(float(g), g_floor) * tau) for g in self.tuning.gain_sensitivity_w]
+        else:
+            self._kp_v, self._kp_y = [0.0, 1.0], [self.kp, self.kp]
         self.band = float(p["guard_band_soe"])
         self.guard_gain = float(p["guard_gain"])
         self.margin = float(p["battery_margin"])
@@ -343,15 +549,20 @@ class OnlineEms:
             return self.soe_target
         return self.soe_target - self.regen_gain * interp_scalar(self._regen_v, self._regen_soe, vehicle_speed_mps)
 
+    def kp_at(self, vehicle_speed_mps: float) -> float:
+        """The proportional gain at this vehicle speed (per unit SoE): E_max / (G(v) tau)."""
+        return interp_scalar(self._kp_v, self._kp_y, vehicle_speed_mps)
+
     def update_factor(self, soe: float, dt_s: float, vehicle_speed_mps: float = 0.0) -> float:
         """s of this step from the measured SoE (mode adaptive), then the integral for the next step."""
         e = self.target_at(vehicle_speed_mps) - soe
-        s_raw = self.s0 + self.kp * e + self.integral
+        kp = self.kp_at(vehicle_speed_mps)
+        s_raw = self.s0 + kp * e + self.integral
         s = min(max(s_raw, self.s_min), self.s_max)
         # conditional integration: not while clamped and the error pushes further out
-        if self.ki > 0.0 and not ((s_raw >= self.s_max and e > 0.0) or (s_raw <= self.s_min and e < 0.0)):
+        if self._inv_ti > 0.0 and not ((s_raw >= self.s_max and e > 0.0) or (s_raw <= self.s_min and e < 0.0)):
             span = self.s_max - self.s_min
-            self.integral = min(max(self.integral + self.ki * e * dt_s, -span), span)
+            self.integral = min(max(self.integral + kp * self._inv_ti * e * dt_s, -span), span)
         return self.guard(s, soe)
 
     # -- decisions ------------------------------------------------------------------------------
@@ -400,20 +611,8 @@ class OnlineEms:
         return p_lo * m, p_hi * m
 
     def _p_fit(self, w: float, te: float) -> float:
-        """Fitted P_batt = b0 + b1 T_e + b2 T_e^2 + P_aux at shaft speed w (one bisection for the three)."""
-        xs = self.rule.sp
-        _, _, _, b0, b1, b2 = self.rule.coef
-        if w <= xs[0]:
-            i, f = 0, 0.0
-        elif w >= xs[-1]:
-            i, f = len(xs) - 2, 1.0
-        else:
-            i = bisect_right(xs, w) - 1
-            f = (w - xs[i]) / (xs[i + 1] - xs[i])
-        c0 = b0[i] + (b0[i + 1] - b0[i]) * f
-        c1 = b1[i] + (b1[i + 1] - b1[i]) * f
-        c2 = b2[i] + (b2[i + 1] - b2[i]) * f
-        return c0 + te * (c1 + c2 * te) + self.rule.p_aux
+        """Fitted P_batt = P_e(T_e) of the model (max of its electric pieces) + P_aux at shaft speed w."""
+        return self.rule.electric_power_fit(w, te) + self.rule.p_aux
 
     def _status(self, w, t, gear, on, ti, te, tb, p_batt, p_lo, p_hi) -> str:
         k = self._k
@@ -518,6 +717,8 @@ __all__ = [
     "OnlineEms",
     "Tuning",
     "derive_tuning",
+    "regen_table",
     "synthetic_sweep",
+    "synthetic_trips",
     "validate_params",
 ]

@@ -53,6 +53,14 @@ target (dJ*/dSoE_N = s E_max) and against PMP (``compare_equivalence_factor``: t
 s_in = s_out). In an energy surplus s_out is ~ the brake reward (energy is worth what braking it
 away earns).
 
+Plant-window pass (``solve_convex(..., respect_plant_battery=True)``, the default; as PMP's). The frozen
+battery (OCV at soe_ref, R the mean of R_dis and R_chg) and the fitted P_e allow battery powers that the
+plant cannot deliver (Insight: ~7.86 kW frozen vs 7.2-7.7 kW true discharge limit, R_dis(SoE)). When the
+solution's true P_batt is beyond the plant's limits at some step (at the model SoE or at the plant's SoE
+under the same controls), the machine torque bounds of every step are cut to the plant's window less a
+1 % margin and the program is solved once more: still one convex program (only bounds change), so the
+relaxations stay tight and s_out keeps its meaning. ``info["passes"]`` says whether it happened.
+
 Timing (``info``): ``setup_s`` (step data, feasibility checks, cvxpy expressions), ``compile_s``
 (cvxpy's canonicalisation, ``problem.compilation_time``), ``solve_s`` (Clarabel's own time).
 """
@@ -60,13 +68,13 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ..convex_model import ConvexModel, fit_convex_model, max_of_pieces
 from ..errors import InfeasibleError, SolverError, UserError
-from ..plant import Controls
+from ..plant import Controls, Plant
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
 
@@ -80,6 +88,8 @@ X_SCALE = 100.0  # SoE in percent
 BRAKE_REWARD = 1e-3
 #: a relaxed inequality counts as loose above this slack, W
 SLACK_TOLERANCE_W = 1.0
+#: relative margin kept from the plant's battery power limits in the plant-window pass (as PMP's)
+PLANT_WINDOW_MARGIN = 0.01
 
 
 @dataclass(frozen=True)
@@ -358,37 +368,105 @@ def split_controls(data: StepData, ti_nm: np.ndarray, te_nm: np.ndarray) -> Cont
     return Controls.from_arrays(data.engine_on, np.where(data.drives, ti, 0.0), te, brake)
 
 
-def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, model: ConvexModel | None = None,
-                 soe_target: float | None = None, brake_reward: float = BRAKE_REWARD,
-                 solver_options: dict | None = None) -> StrategyResult:
-    """Solve Eq. 29 for the given on/off (None: engine always on, the paper's case 1). Method "cvx".
+def _torque_at_power(pieces: np.ndarray, p_w: np.ndarray, none_below: float) -> np.ndarray:
+    """Per step, min over the pieces of each piece's larger root of c0 + c1 T + c2 T^2 = p (the increasing side).
 
-    ``engine_on``: one bool per step (e.g. PMP's ``controls.engine_on``). ``soe_target`` defaults to
-    ``soe0``. ``solver_options`` go to Clarabel (e.g. ``{"max_iter": 50}``).
-    Raises UserError (bad arguments), InfeasibleError (a step's torque or battery demand beyond the
-    limits, SoE target out of reach: checked before the solver, the message names the step, time and
-    limit) and SolverError (any status other than ``optimal``, named).
-
-    ``cpu_s`` excludes the model fit (``info["fit_s"]`` when it was done here). ``info``: status,
-    timings (``setup_s`` numpy + cvxpy expression building, ``compile_s`` cvxpy canonicalisation,
-    ``solve_s`` Clarabel, ``wall_s``), fitted fuel of the solution (``objective_fuel_g``), model
-    SoE, slack summaries, ``s_out_*``; per-step arrays under ``info["per_step"]``.
+    For the max of convex pieces on its increasing side: max_j q_j(T) <= p iff T <= that value, and
+    max_j q_j(T) >= p iff T >= it. A piece that never reaches down to p (p below its vertex) gives its vertex
+    for an upper bound (``none_below=nan``: the nearest torque) or -inf for a lower one (``none_below=-inf``:
+    every T qualifies). A piece with c2 = 0 and c1 <= 0 (a machine that cannot act) gives +inf.
     """
+    out = np.full(p_w.shape, np.inf)
+    for j in range(pieces.shape[0]):
+        c0, c1, c2 = pieces[j, 0], pieces[j, 1], pieces[j, 2]
+        x = p_w - c0
+        disc = c1 * c1 + 4.0 * c2 * x
+        with np.errstate(invalid="ignore", divide="ignore"):
+            denom = c1 + np.sqrt(np.maximum(disc, 0.0))
+            root = np.where(denom > 0.0, 2.0 * x / np.where(denom > 0.0, denom, 1.0), np.inf)
+            vertex = np.where(c2 > 0.0, -c1 / np.where(c2 > 0.0, 2.0 * c2, 1.0), -np.inf)
+        no_root = disc < 0.0
+        fallback = vertex if np.isnan(none_below) else np.full(p_w.shape, none_below)
+        root = np.where(no_root, fallback, root)
+        out = np.minimum(out, root)
+    return out
+
+
+def plant_battery_window(vehicle: Vehicle, data: StepData, te_nm: np.ndarray, soe_start: np.ndarray,
+                         soe_start_plant: np.ndarray | None = None,
+                         margin: float = PLANT_WINDOW_MARGIN) -> tuple[np.ndarray, StepData, np.ndarray]:
+    """The plant-window check and the tightened step data (the second pass of ``solve_convex``).
+
+    ``te_nm``: the commanded machine torques, ``soe_start``: the model's SoE at the start of each step;
+    ``soe_start_plant`` (optional): the plant's SoE under the same controls. The plant's SoE drifts from
+    the model's (frozen OCV, mean R: measured up to 0.02 below it on ARTEMIS motorway for the Insight,
+    ~70 W of discharge limit), so with both given the limits are the narrower of the two.
+    Violated: the TRUE P_e at ``te_nm`` (machine map) plus P_aux is beyond the plant's battery power limits
+    (``Battery.power_limits_w``: true OCV(SoE), R_dis / R_chg(SoE) and the voltage window) at that SoE.
+    Tightened window (every step where the machine can act): the plant's limits less ``margin`` (relative;
+    the plant's SoE drifts from the model's) and less the fit error P_e_true - P_e_fit at ``te_nm`` where it
+    makes the fit optimistic, turned into machine torque bounds on the model's pieces and intersected with
+    the old ones. The bounds never forbid T_e = 0 nor the least machine torque that meets the demand
+    (the step stays feasible for the program; the plant may then still saturate there).
+    Returns (violated, tightened data, tightened steps).
+    """
+    bat = vehicle.battery
+    k = data.k_em
+    w_e = k * data.shaft_speed_radps
+    p_aux = vehicle.accessory_power_w
+    active = data.machine_torque_max_nm - data.machine_torque_min_nm > 0.0
+    p_fit = data.elec_power_w(te_nm)
+    p_true = np.where(active, vehicle.machine.electric_power_w(w_e, te_nm), 0.0)
+    p_lo_pl, p_hi_pl = (np.asarray(v, dtype=float) for v in bat.power_limits_w(soe_start))
+    if soe_start_plant is not None:
+        lo_p, hi_p = bat.power_limits_w(soe_start_plant)
+        p_lo_pl, p_hi_pl = np.maximum(p_lo_pl, lo_p), np.minimum(p_hi_pl, hi_p)
+    pb = p_true + p_aux
+    tol = 1e-6 * np.maximum(1.0, np.abs(pb))
+    violated = active & ((pb > p_hi_pl + tol) | (pb < p_lo_pl - tol))
+    err = p_true - p_fit
+    hi_w = np.maximum(p_hi_pl * (1.0 - margin) - np.maximum(err, 0.0), p_aux)  # never below P_e = 0
+    lo_w = np.minimum(p_lo_pl * (1.0 - margin) - np.minimum(err, 0.0), p_aux)
+    te_hi = _torque_at_power(data.elec_pieces, hi_w - p_aux, np.nan)
+    te_lo = _torque_at_power(data.elec_pieces, lo_w - p_aux, -np.inf)
+    te_need = (data.shaft_torque_nm - data.drives * data.engine_torque_max_nm) / k  # least T_e meeting T_dem
+    old_lo, old_hi = data.machine_torque_min_nm, data.machine_torque_max_nm
+    new_hi = np.minimum(old_hi, np.maximum(te_hi, 0.0))
+    new_hi = np.maximum(new_hi, np.minimum(te_need, old_hi))
+    new_lo = np.minimum(np.maximum(old_lo, np.minimum(te_lo, 0.0)), new_hi)
+    new_hi = np.where(active, new_hi, old_hi)
+    new_lo = np.where(active, new_lo, old_lo)
+    tightened = (new_hi < old_hi - 1e-9) | (new_lo > old_lo + 1e-9)
+    return violated, replace(data, machine_torque_min_nm=new_lo, machine_torque_max_nm=new_hi), tightened
+
+
+@dataclass
+class _Pass:
+    """One solve of the program: solver values (SI) and timings."""
+
+    data: StepData
+    reach: dict
+    problem: object
+    handles: dict
+    setup_s: float
+    compile_s: float
+    solve_s: float
+    ti: np.ndarray
+    te: np.ndarray
+    pe: np.ndarray
+    i: np.ndarray
+    soe: np.ndarray
+    controls: Controls
+
+
+def _solve_pass(data: StepData, model: ConvexModel, soe0: float, target: float, soe_limits, brake_reward: float,
+                solver_options: dict | None) -> _Pass:
     import cvxpy as cp
 
-    fit_s = 0.0
-    if model is None:
-        t0 = time.perf_counter()
-        model = fit_convex_model(vehicle)
-        fit_s = time.perf_counter() - t0
-    t_start = time.perf_counter()
-    target = soe0 if soe_target is None else soe_target
-    on, soe0, target = _validate(vehicle, demand, soe0, engine_on, target)
-    soe_limits = tuple(float(v) for v in vehicle.battery.soe_limits)
-    data = step_data(vehicle, demand, on, model)
+    t0 = time.perf_counter()
     reach = check_feasibility(data, model, soe0, target, soe_limits)
     problem, v = build_problem(data, model, soe0, target, soe_limits, brake_reward)
-    setup_s = time.perf_counter() - t_start
+    setup_s = time.perf_counter() - t0
     try:
         with warnings.catch_warnings():  # cvxpy warns on inaccurate solutions: we raise SolverError instead
             warnings.simplefilter("ignore", UserWarning)
@@ -401,17 +479,84 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
                               f"passed: the SoE window and target {target:g} cannot be met together")
     if status != cp.OPTIMAL:
         raise SolverError(f"convex program: Clarabel status {status!r} (wanted 'optimal')")
-    wall = time.perf_counter() - t_start
     stats = problem.solver_stats
-    solve_s = float(stats.solve_time) if stats.solve_time is not None else float("nan")
-    compile_s = float(getattr(problem, "compilation_time", None) or float("nan"))
-
     ti = v["ti"].value * T_SCALE_NM
     te = v["te"].value * T_SCALE_NM
-    pe = v["pe"].value * P_SCALE_W
-    i = v["i"].value * I_SCALE_A
-    soe = v["x"].value / X_SCALE
-    controls = split_controls(data, ti, te)
+    return _Pass(
+        data=data, reach=reach, problem=problem, handles=v, setup_s=setup_s,
+        compile_s=float(getattr(problem, "compilation_time", None) or float("nan")),
+        solve_s=float(stats.solve_time) if stats.solve_time is not None else float("nan"),
+        ti=ti, te=te, pe=v["pe"].value * P_SCALE_W, i=v["i"].value * I_SCALE_A, soe=v["x"].value / X_SCALE,
+        controls=split_controls(data, ti, te))
+
+
+def _plant_soe(vehicle: Vehicle, demand, run: _Pass, soe0: float) -> np.ndarray:
+    """The plant's SoE at the start of each step under the pass's controls (~5 ms per 1000 steps)."""
+    return Plant(vehicle).simulate(demand, run.controls, soe0).soe_start
+
+
+def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, model: ConvexModel | None = None,
+                 soe_target: float | None = None, brake_reward: float = BRAKE_REWARD,
+                 solver_options: dict | None = None, respect_plant_battery: bool = True) -> StrategyResult:
+    """Solve Eq. 29 for the given on/off (None: engine always on, the paper's case 1). Method "cvx".
+
+    ``engine_on``: one bool per step (e.g. PMP's ``controls.engine_on``). ``soe_target`` defaults to
+    ``soe0``. ``solver_options`` go to Clarabel (e.g. ``{"max_iter": 50}``).
+    Raises UserError (bad arguments), InfeasibleError (a step's torque or battery demand beyond the
+    limits, SoE target out of reach: checked before the solver, the message names the step, time and
+    limit) and SolverError (any status other than ``optimal``, named).
+
+    ``respect_plant_battery`` (the plant-window pass, as in PMP): the frozen battery (Eq. 22-24, mean R)
+    and the fitted P_e allow battery powers the plant cannot deliver (SoE-dependent OCV and R, R_dis >
+    R_chg, fit error). When the solution's true P_batt is beyond the plant's limits at any step along the
+    model SoE trajectory or along the plant's SoE under the same controls (one plant simulation, ~5 ms
+    per 1000 steps: the plant's SoE drifts below the model's by up to 0.02 on long motorway cycles), the
+    machine torque bounds are tightened to the plant's window (``plant_battery_window``, margin
+    ``PLANT_WINDOW_MARGIN``) and the program is solved once more. ``info``: ``passes`` (1 or 2),
+    ``battery_window``, ``plant_window_violations_first_pass``, ``plant_window_tightened_steps`` (steps whose
+    bounds the second pass tightened), ``plant_battery_limit_steps`` (violations of the returned solution).
+    If the tightened program is infeasible the first solution is kept (``battery_window`` says so).
+
+    ``cpu_s`` excludes the model fit (``info["fit_s"]`` when it was done here). ``info``: status,
+    timings summed over the passes (``setup_s`` numpy + cvxpy expression building, ``compile_s`` cvxpy
+    canonicalisation, ``solve_s`` Clarabel, ``wall_s``), fitted fuel of the solution (``objective_fuel_g``),
+    model SoE, slack summaries, ``s_out_*``; per-step arrays under ``info["per_step"]``.
+    """
+    fit_s = 0.0
+    if model is None:
+        t0 = time.perf_counter()
+        model = fit_convex_model(vehicle)
+        fit_s = time.perf_counter() - t0
+    t_start = time.perf_counter()
+    target = soe0 if soe_target is None else soe_target
+    on, soe0, target = _validate(vehicle, demand, soe0, engine_on, target)
+    soe_limits = tuple(float(v) for v in vehicle.battery.soe_limits)
+    data = step_data(vehicle, demand, on, model)
+    run = _solve_pass(data, model, soe0, target, soe_limits, brake_reward, solver_options)
+    passes = [run]
+    window, n_first, n_tight, violated = "frozen", 0, 0, np.zeros(data.dt_s.shape, bool)
+    if respect_plant_battery:
+        violated, tight_data, tightened = plant_battery_window(vehicle, data, run.controls.motor_torque_nm,
+                                                               run.soe[:-1], _plant_soe(vehicle, demand, run, soe0))
+        n_first = int(np.count_nonzero(violated))
+        if n_first:
+            n_tight = int(np.count_nonzero(tightened))
+            try:
+                second = _solve_pass(tight_data, model, soe0, target, soe_limits, brake_reward, solver_options)
+            except InfeasibleError:
+                window = "frozen (plant window infeasible: first pass kept)"
+            else:
+                passes.append(second)
+                run = second
+                window = "frozen + plant (2 passes)"
+                violated = plant_battery_window(vehicle, data, run.controls.motor_torque_nm, run.soe[:-1],
+                                                _plant_soe(vehicle, demand, run, soe0))[0]
+    wall = time.perf_counter() - t_start
+
+    v, data = run.handles, run.data
+    ti, te, pe, i, soe, controls = run.ti, run.te, run.pe, run.i, run.soe, run.controls
+    problem = run.problem
+    stats = problem.solver_stats
     slack = relaxation_slacks(data, model, te, pe, i)
     s_out = equivalence_factor_from_dual(v["cons"]["dynamics"].dual_value, model)
     dt = data.dt_s
@@ -426,15 +571,21 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
         **{k: slack.pop(k) for k in ("slack_machine_w", "slack_battery_w")},
     }
     info = {
-        "status": status,
+        "status": problem.status,
         "solver": "CLARABEL",
         "engine_always_on": engine_on is None,
         "fit_s": fit_s,
-        "setup_s": setup_s,
-        "compile_s": compile_s,
-        "solve_s": solve_s,
+        "setup_s": sum(p.setup_s for p in passes),
+        "compile_s": sum(p.compile_s for p in passes),
+        "solve_s": sum(p.solve_s for p in passes),
         "wall_s": wall,
-        "iterations": int(stats.num_iters) if stats.num_iters is not None else None,
+        "passes": len(passes),
+        "battery_window": window,
+        "plant_window_margin": PLANT_WINDOW_MARGIN,
+        "plant_window_violations_first_pass": n_first,
+        "plant_window_tightened_steps": n_tight,
+        "plant_battery_limit_steps": int(np.count_nonzero(violated)),
+        "iterations": sum(int(p.problem.solver_stats.num_iters or 0) for p in passes),
         "objective_fuel_g": fuel_g,
         "objective_fuel_l_per_100km": (fuel_g / vehicle.engine.fuel_density_g_per_l / (demand.distance_m / 1000.0)
                                        * 100.0 if demand.distance_m > 0 else float("nan")),
@@ -442,7 +593,7 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
         "soe_final_model": float(soe[-1]),
         "soe_min_model": float(np.min(soe)),
         "soe_max_model": float(np.max(soe)),
-        "soe_final_reachable": reach["soe_final_reachable"],
+        "soe_final_reachable": run.reach["soe_final_reachable"],
         "brake_reward": brake_reward,
         "friction_brake_energy_j": brake_j,
         **slack,
@@ -492,6 +643,6 @@ def compare_equivalence_factor(s_out: float | np.ndarray, s_pmp: float, rel_tol:
     return {"s_in": float(s_pmp), "s_out": s, "rel_diff": rel, "rel_tol": rel_tol, "match": bool(rel <= rel_tol)}
 
 
-__all__ = ["BRAKE_REWARD", "SLACK_TOLERANCE_W", "StepData", "build_problem", "check_feasibility",
-           "compare_equivalence_factor", "equivalence_factor_from_dual", "relaxation_slacks", "solve_convex",
-           "split_controls", "step_data"]
+__all__ = ["BRAKE_REWARD", "PLANT_WINDOW_MARGIN", "SLACK_TOLERANCE_W", "StepData", "build_problem",
+           "check_feasibility", "compare_equivalence_factor", "equivalence_factor_from_dual", "plant_battery_window",
+           "relaxation_slacks", "solve_convex", "split_controls", "step_data"]

@@ -98,7 +98,8 @@ GARBAGE_CELLS = st.one_of(
 )
 HEADERS = st.one_of(
     st.sampled_from(["time_s,speed_kmh", "time_s,speed_kmh,gear", " time_s , speed_kmh ", "speed_kmh,time_s",
-                     "gear,time_s,speed_kmh,extra", "time_s", "t,v", "time_s,speed_mps", "", "time_s,time_s,speed_kmh"]),
+                     "gear,time_s,speed_kmh,extra", "time_s", "t,v", "time_s,speed_mps", "",
+                     "time_s,time_s,speed_kmh"]),
     st.permutations(["time_s", "speed_kmh", "gear"]).map(",".join),
 )
 
@@ -177,8 +178,8 @@ def test_cycle_random_bytes(data):
     check_cycle_file(path)
 
 
-@pytest.mark.fault(case=CASE, fault="cycle CSV: plausible header, random cells (NaN, inf, empty, huge, negative, text), "
-                   "unsorted time, non-uniform steps, duplicated rows, missing/extra cells (hypothesis)",
+@pytest.mark.fault(case=CASE, fault="cycle CSV: plausible header, random cells (NaN, inf, empty, huge, negative, "
+                   "text), unsorted time, non-uniform steps, duplicated rows, missing/extra cells (hypothesis)",
                    expected="InputFileError naming the file and line, or a valid cycle whose demand is finite")
 @FUZZ
 @given(text=cycle_texts())

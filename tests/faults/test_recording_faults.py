@@ -51,7 +51,7 @@ def long_cycle_csv(tmp_path_factory) -> Path:
 @pytest.fixture
 def own_domain(monkeypatch):
     """A ROS domain of its own for runs in other processes; discovery never beyond this machine."""
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.Random(os.getpid() + 1).randint(60, 99)))
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.SystemRandom().randint(43, 101)))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 

@@ -339,7 +339,7 @@ def test_ems_answers_bad_demands_with_a_safe_fallback(rclpy_context, vehicle):
 def own_domain(monkeypatch):
     """A ROS domain of its own for a multi-process test (other test runs on this machine stay apart);
     discovery LOCALHOST: never beyond this machine."""
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.Random(os.getpid()).randint(60, 99)))
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.SystemRandom().randint(43, 101)))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 
