@@ -10,7 +10,9 @@ and at the end that the bag reads back (``BagReader``: every topic's count equal
 How: the repeated cycle is written as a CSV to a temporary folder; a thread samples VmRSS every
 20 ms with the wall time; the recorder stamps each message with its receive (wall) time, so the
 state of a repetition's last step gives that repetition's end time (steps/s between two such ends)
-and the RSS sample just after it. DDS stays on this machine (``ensure_local_dds``).
+and the RSS sample just after it. The process's CPU time per step is sampled the same way: on a
+shared machine steps/s follow the load of other processes, CPU us/step does not.
+DDS stays on this machine (``ensure_local_dds``).
 """
 from __future__ import annotations
 
@@ -51,30 +53,30 @@ def repeated_cycle_csv(cycle, reps: int, path: Path) -> Path:
 
 
 class RssSampler(threading.Thread):
-    """(wall time ns, RSS MiB) every ``period_s`` until stopped."""
+    """(wall time ns, RSS MiB, process CPU s) every ``period_s`` until stopped."""
 
     def __init__(self, period_s: float = 0.02) -> None:
         super().__init__(daemon=True)
         self.period_s = period_s
-        self.samples: list[tuple[int, float]] = []
+        self.samples: list[tuple[int, float, float]] = []
         self._stop_event = threading.Event()
 
     def run(self) -> None:
         while not self._stop_event.is_set():
-            self.samples.append((time.time_ns(), rss_mib()))
+            self.samples.append((time.time_ns(), rss_mib(), time.process_time()))
             self._stop_event.wait(self.period_s)
 
     def stop(self) -> None:
         self._stop_event.set()
         self.join()
-        self.samples.append((time.time_ns(), rss_mib()))
+        self.samples.append((time.time_ns(), rss_mib(), time.process_time()))
 
-    def at(self, t_ns: int) -> float:
-        """The first sample at or after ``t_ns``."""
-        for t, r in self.samples:
+    def at(self, t_ns: int) -> tuple[float, float]:
+        """(RSS MiB, CPU s) of the first sample at or after ``t_ns``."""
+        for t, r, c in self.samples:
             if t >= t_ns:
-                return r
-        return self.samples[-1][1]
+                return r, c
+        return self.samples[-1][1], self.samples[-1][2]
 
 
 def long_run(reps: int = 10, cycle_name: str = "wltc_class3b", workdir: Path | None = None) -> dict:
@@ -111,17 +113,21 @@ def long_run(reps: int = 10, cycle_name: str = "wltc_class3b", workdir: Path | N
             raise AssertionError("the bag's states are not steps 0..N-1 in order")
         reps_out = []
         t_prev = int(demand_t[0])
+        cpu_prev = sampler.at(t_prev)[1]
         for r in range(reps):
             last = (r + 1) * per_rep - 1
             t_end = int(state_t[last])
+            rss, cpu = sampler.at(t_end)
             reps_out.append({"repetition": r + 1, "steps": per_rep, "wall_s": (t_end - t_prev) * 1e-9,
-                             "steps_per_s": per_rep / ((t_end - t_prev) * 1e-9), "rss_mib": sampler.at(t_end)})
-            t_prev = t_end
+                             "steps_per_s": per_rep / ((t_end - t_prev) * 1e-9), "rss_mib": rss,
+                             "cpu_us_per_step": (cpu - cpu_prev) / per_rep * 1e6})
+            t_prev, cpu_prev = t_end, cpu
         out = {
             "cycle": base.name, "repetitions": reps, "steps": s["steps"], "steps_expected": reps * per_rep,
             "complete": s["complete"], "fallbacks": s["fallbacks"], "ignored_replies": s["ignored_replies"],
             "wall_s": s["wall_s"], "steps_per_s": s["steps_per_s"], "executor": result.executor,
-            "rss_start_mib": rss_start, "rss_first_step_mib": sampler.at(int(state_t[0])), "rss_peak_mib": max(r for _, r in sampler.samples),
+            "rss_start_mib": rss_start, "rss_first_step_mib": sampler.at(int(state_t[0]))[0],
+            "rss_peak_mib": max(r for _, r, _ in sampler.samples),
             "rss_end_mib": sampler.samples[-1][1], "per_repetition": reps_out,
             "bag": {"bytes": bag.stat().st_size, "truncated": reader.truncated, "counts": counts,
                     "summary_metadata": reader.last_metadata("hev_ems.summary") is not None},
@@ -132,6 +138,7 @@ def long_run(reps: int = 10, cycle_name: str = "wltc_class3b", workdir: Path | N
     out["rss_growth_after_first_mib"] = steady[-1] - steady[0]
     out["rss_growth_per_repetition_mib"] = (steady[-1] - steady[0]) / max(len(steady) - 1, 1)
     out["steps_per_s_last_over_first"] = rates[-1] / rates[0]
+    out["cpu_per_step_last_over_first"] = reps_out[-1]["cpu_us_per_step"] / reps_out[0]["cpu_us_per_step"]
     return out
 
 
@@ -142,12 +149,13 @@ def print_report(r: dict) -> None:
     print(f"RSS before the run {r['rss_start_mib']:.1f} MiB (rclpy not yet loaded), at the first step "
           f"{r['rss_first_step_mib']:.1f} MiB, peak {r['rss_peak_mib']:.1f} MiB, after "
           f"{r['rss_end_mib']:.1f} MiB")
-    print(f"{'rep':>4s} {'steps/s':>8s} {'wall s':>7s} {'RSS MiB':>8s}")
+    print(f"{'rep':>4s} {'steps/s':>8s} {'wall s':>7s} {'CPU us/step':>12s} {'RSS MiB':>8s}")
     for x in r["per_repetition"]:
-        print(f"{x['repetition']:4d} {x['steps_per_s']:8.0f} {x['wall_s']:7.2f} {x['rss_mib']:8.1f}")
+        print(f"{x['repetition']:4d} {x['steps_per_s']:8.0f} {x['wall_s']:7.2f} {x['cpu_us_per_step']:12.0f} "
+              f"{x['rss_mib']:8.1f}")
     print(f"RSS growth from the end of repetition 2 to the end of the last: {r['rss_growth_after_first_mib']:+.2f} MiB "
           f"({r['rss_growth_per_repetition_mib']:+.3f} MiB per repetition); steps/s last/first "
-          f"{r['steps_per_s_last_over_first']:.2f}")
+          f"{r['steps_per_s_last_over_first']:.2f}, CPU per step last/first {r['cpu_per_step_last_over_first']:.2f}")
     b = r["bag"]
     print(f"bag: {b['bytes'] / 1e6:.1f} MB, truncated {b['truncated']}, summary metadata {b['summary_metadata']}, "
           "counts " + ", ".join(f"{k} {v}" for k, v in b["counts"].items()))

@@ -25,6 +25,7 @@ BENCHES = {
     "dp": ["--cycles", "nedc,wltc_class3b", "--grid"],
     "adaptive": [],
     "loop": [],
+    "long_run": [],
 }
 
 

@@ -13,14 +13,18 @@ hev_ems:
     diagnostics_period_steps: 100
     # SoE the adaptation holds; 0: the SoE at reset (the run's start) [0.0, 1.0]
     soe_target: 0.0
-    # nominal equivalence factor; 0: derived from the vehicle (charge-sustaining s of a synthetic steady-speed sweep) [0.0, 100.0]
+    # nominal equivalence factor; 0: derived from the vehicle (charge-sustaining s of synthetic stop-and-go trips) [0.0, 100.0]
     s0: 0.0
     # equivalence factor of strategy fixed; 0: s0 [0.0, 100.0]
     s_fixed: 0.0
-    # closed-loop time constant of the proportional SoE feedback, s (Kp = E_max / (G tau), G = -dP_batt/ds of the sweep) [1.0, 1000000.0]
-    time_constant_s: 60.0
-    # integral time T_i of the SoE feedback, s (Ki = Kp / T_i); 0: no integral [0.0, 10000000.0]
+    # closed-loop time constant of the proportional SoE feedback, s (Kp(v) = E_max / (G(v) tau), G = -dP_batt/ds of synthetic trips) [1.0, 1000000.0]
+    time_constant_s: 40.0
+    # integral time T_i of the SoE feedback, s (Ki = Kp(v) / T_i); 0: no integral [0.0, 10000000.0]
     integral_time_s: 10000.0
+    # schedule the gain on the vehicle speed, Kp(v) = E_max / (G(v) tau) (false: one gain from the trips' mean G)
+    gain_schedule: true
+    # lowest G(v) used for the gain, relative to the trips' mean G (caps Kp(v) at 1 / this times the nominal gain) [0.01, 1.0]
+    gain_floor_rel: 0.25
     # lower bound of the adapted s, relative to s0 [0.0, 1.0]
     s_min_rel: 0.7
     # upper bound of the adapted s, relative to s0 [1.0, 10.0]

@@ -38,10 +38,11 @@ it stays convex and the convex program stays a convex program (one cone per piec
   with a full-load enrichment knee (the Insight: linear to ~70 % load, then steep) are far from one
   parabola. ``"quadratic"``: the paper's Eq. 25.
 
-Default for now: "quadratic" (the paper's) for both, so that recorded runs and the online EMS tuning
-stay as they were; "two_branch" for both cuts the gap to DP on every measured case (the doc above).
-``a0..b2`` are ALWAYS the paper's single quadratics (Eq. 25-26, what ``coefficients`` returns and
-``hev-ems fit`` prints); ``fuel_pieces`` / ``electric_pieces`` (shape (pieces, nodes, 3): c0, c1, c2)
+Default: "two_branch" for both (``DEFAULT_FUEL_FIT`` / ``DEFAULT_ELECTRIC_FIT``): it cuts the gap to DP
+on every measured case (the doc above). ``a0..b2`` are ALWAYS the paper's single quadratics (Eq. 25-26,
+what ``coefficients`` returns; ``hev-ems fit`` prints the pieces used and, as the reference, the errors
+of these quadratics, ``paper_quadratic_model``); ``fuel_pieces`` / ``electric_pieces``
+(shape (pieces, nodes, 3): c0, c1, c2)
 are what ``fuel_power_w`` / ``electric_power_w`` evaluate and the strategies use. With both fits
 "quadratic" the pieces are exactly a and b.
 

@@ -245,7 +245,7 @@ def _run_in_process(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_
         for n in nodes:
             executor.add_node(n)
         setup_s = time.perf_counter() - t_setup
-        with _sigint_requests_stop(sim.request_stop):
+        with sigint_requests_stop(sim.request_stop):
             summary = sim.run(executor)
             loop_s = summary.wall_s
             try:
@@ -292,7 +292,7 @@ def _drain(executor, recorder, steps: int, context, timeout_s: float = 2.0) -> N
 
 
 @contextmanager
-def _sigint_requests_stop(stop):
+def sigint_requests_stop(stop):
     """Ctrl-C (SIGINT) calls ``stop()`` (the run ends before its next step, the summary and the
     bag are finished); a second Ctrl-C raises KeyboardInterrupt at once. A KeyboardInterrupt
     raised asynchronously inside rclpy's executor can come out of pybind11 as a RuntimeError and
@@ -423,7 +423,7 @@ def _run_processes(cyc, veh, bag, ems_params, strategy, soe0, max_steps, reply_t
             warnings: list[str] = []
             stop = [False]
             try:
-                with _sigint_requests_stop(lambda: stop.__setitem__(0, True)):
+                with sigint_requests_stop(lambda: stop.__setitem__(0, True)):
                     while procs["sim"].poll() is None and not stop[0]:
                         status = procs["ems"].poll()
                         if status is not None:

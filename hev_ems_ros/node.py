@@ -25,6 +25,8 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections import deque
+from itertools import islice
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -45,6 +47,8 @@ from .ros_util import (
 NODE_NAME = "hev_ems"
 STATUS_CODES = {"OK": 0, "SATURATED": 1, "FALLBACK": 2}
 MAX_VEHICLE_SPEED_MPS = 500.0 / 3.6  # cycles.MAX_SPEED_KMH
+DECISION_TIMES_KEPT = 100_000  # decision times kept for the percentiles (a long run's memory stays flat)
+DIAGNOSTICS_WINDOW = 1000  # decisions the /diagnostics percentiles cover
 SHAFT_SPEED_MARGIN = 2.0  # plausible shaft speeds: up to this times the fastest component's limit
 
 # Parameters of the node itself (the core's come from OnlineEms.PARAMETERS).
@@ -128,7 +132,10 @@ class EmsNode(Node):
         self._last_step: int | None = None
         self._last_soe = 0.5
         self._last_level = "OK"
-        self.decision_times_s: list[float] = []
+        # decision compute times: the most recent ones (bounded, so a long run stays flat) plus running totals
+        self.decision_times_s: deque[float] = deque(maxlen=DECISION_TIMES_KEPT)
+        self._decisions = 0
+        self._decision_total_s = 0.0
         self.counts = {"demands": 0, "ok": 0, "saturated": 0, "fallback": 0, "errors": 0, "resets": 0,
                        "invalid_demands": 0}
         m = vehicle.machine
@@ -245,7 +252,10 @@ class EmsNode(Node):
                 self.get_logger().error(f"step {k}: strategy failed ({exc}); sending the fallback split")
             d, torques = self._fallback(msg)
             status = "FALLBACK"
-        self.decision_times_s.append(time.perf_counter() - t0)
+        took = time.perf_counter() - t0
+        self.decision_times_s.append(took)
+        self._decisions += 1
+        self._decision_total_s += took
         self._publish(msg, k, d, torques, status)
 
     def _publish(self, msg, k: int, d, torques: tuple[float, float, float], status: str) -> None:
@@ -265,15 +275,16 @@ class EmsNode(Node):
         if level != self._last_level or self.counts["demands"] % self._node_values["diagnostics_period_steps"] == 0:
             self.publish_diagnostics(msg.header.stamp, level)
 
-    def decision_stats(self) -> dict[str, Any]:
-        """Decision compute time (the core's decide, in this process): p50/p99/max in us, count."""
-        return {"decisions": len(self.decision_times_s), "total_s": float(sum(self.decision_times_s)),
-                **percentiles_us(self.decision_times_s)}
+    def decision_stats(self, window: int | None = None) -> dict[str, Any]:
+        """Decision compute time (the core's decide, in this process): count, total, and p50/p99/max in us
+        over the last ``window`` decisions (default: all kept, the last DECISION_TIMES_KEPT)."""
+        times = list(islice(reversed(self.decision_times_s), window)) if window else self.decision_times_s
+        return {"decisions": self._decisions, "total_s": self._decision_total_s, **percentiles_us(times)}
 
     def publish_diagnostics(self, stamp_msg=None, level: str | None = None) -> None:
         level = level or ("WARN" if self.counts["fallback"] else "OK")
         self._last_level = level
-        stats = self.decision_stats()
+        stats = self.decision_stats(DIAGNOSTICS_WINDOW)
         values = {**self.counts, "strategy": self._node_values["strategy"],
                   "decision_p50_us": stats["p50_us"], "decision_p99_us": stats["p99_us"]}
         message = "fallback split sent" if level == "WARN" else "deciding"

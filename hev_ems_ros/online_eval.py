@@ -95,8 +95,10 @@ def simulate_online(vehicle: Vehicle, demand, ems: OnlineEms, soe0: float = 0.5,
 # the table
 
 
-def _dp_key(vehicle: Vehicle, cycle: str) -> str:
-    return f"{vehicle.name}|{cycle}"
+def _dp_key(vehicle: Vehicle, cycle: str, model=None) -> str:
+    """Cache key: vehicle, cycle and the convex model's fits (s_ref and the offline PMP depend on them)."""
+    fits = f"|{model.fuel_fit}/{model.electric_fit}" if model is not None else ""
+    return f"{vehicle.name}|{cycle}{fits}"
 
 
 def offline_reference(off) -> dict[str, Any]:
@@ -136,8 +138,8 @@ def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5
     """One row per (vehicle, cycle): online adaptive EMS vs DP and offline PMP (engine on/off).
 
     ``gap_pct`` = 100 (corrected fuel online - DP) / DP, corrected with the offline PMP's s_ref.
-    ``dp_cache``: a JSON file that keeps DP/PMP figures between calls (keyed by vehicle and cycle; delete
-    it when DP changes).
+    ``dp_cache``: a JSON file that keeps DP/PMP figures between calls (keyed by vehicle, cycle and the
+    convex model's fits; delete it when DP, the plant or a vehicle file changes: the key cannot see that).
     """
     from .convex_model import fit_convex_model
     from .cycles import compute_demand, load_cycle
@@ -152,7 +154,7 @@ def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5
         ems = OnlineEms(vehicle, "adaptive", params or {}, model=model)
         for cycle in cycles:
             demand = compute_demand(load_cycle(cycle), vehicle)
-            key = _dp_key(vehicle, cycle)
+            key = _dp_key(vehicle, cycle, model)
             if key not in cache:
                 off = solve_offline(vehicle, demand, methods=("pmp", "dp"), engine_onoff=True, soe0=soe0, model=model)
                 cache[key] = offline_reference(off)
@@ -195,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--vehicles", default=None, help="comma-separated vehicle names or YAML paths "
                     "(default: the built-in vehicle and ../shared/vehicles/vehicle_insight.yaml when present)")
     ap.add_argument("--param", action="append", default=[], help="EMS parameter NAME=VALUE (repeatable)")
-    ap.add_argument("--dp-cache", type=Path, default=None, help="JSON file caching the DP/PMP reference")
+    ap.add_argument("--dp-cache", type=Path, default=None, help="JSON file caching the DP/PMP reference "
+                    "(keyed by vehicle, cycle and model fits; delete it after a change to DP, the plant or a vehicle)")
     ap.add_argument("--json", action="store_true", help="print the rows as JSON")
     args = ap.parse_args(argv)
     try:

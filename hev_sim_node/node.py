@@ -493,13 +493,11 @@ def main(argv: list[str] | None = None) -> int:
         print(USAGE)
         return 0
     import rclpy
-
-    from hev_ems_ros.ros_env import ensure_local_dds
-    from hev_ems_ros.ros_util import make_executor
-
     from rclpy.signals import SignalHandlerOptions
 
-    from hev_ems_ros.loop import _sigint_requests_stop
+    from hev_ems_ros.loop import sigint_requests_stop
+    from hev_ems_ros.ros_env import ensure_local_dds
+    from hev_ems_ros.ros_util import make_executor
 
     ensure_local_dds()
     # Ctrl-C / SIGINT: the run stops before its next step and the states are delivered (not a
@@ -527,7 +525,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise UserError(f"cannot write bag {bag.path}: {exc.strerror or exc}") from None
             recorder = Recorder(bag, context=node.context)
             executor.add_node(recorder)
-        with _sigint_requests_stop(node.request_stop):
+        with sigint_requests_stop(node.request_stop):
             summary = node.run(executor)
             node.wait_delivered()
         code = 0 if summary.complete else 1

@@ -142,17 +142,19 @@ def test_integral_accumulates_and_anti_windup_holds(vehicle, model, tuning):
     s2 = ems.update_factor(0.49, 1.0, 30.0)
     assert ems.s_min < s1 < s2 < ems.s_max  # integral acts
     ems.reset(0.5)
+    v, e = 30.0, 0.05  # an error whose proportional part alone stays inside the bounds
+    kp = ems.kp_at(v)
+    assert ems.s0 + kp * e < ems.s_max
     for _ in range(100_000):  # a persistent deficit: s saturates, the integral stops growing
-        s = ems.update_factor(0.30, 1.0)
+        s = ems.update_factor(0.5 - e, 1.0, v)
         assert ems.s_min - 1e-12 <= s <= ems.s_max + 1e-12
     assert s == pytest.approx(ems.s_max)
     assert abs(ems.integral) <= ems.s_max - ems.s_min + 1e-12
     wound = ems.integral
     # conditional integration: clamped at s_max with e > 0, the integral did not wind beyond what it needed
-    kp0 = ems.kp_at(0.0)  # update_factor was called at standstill
-    assert 0.0 < wound <= ems.s_max - ems.s0 - kp0 * 0.2 + kp0 / 100.0 * 0.2 + 1e-9
+    assert 0.0 < wound <= ems.s_max - ems.s0 - kp * e + kp / 100.0 * e + 1e-9
     # when the error reverses, s leaves the bound at once (no wound-up integral holding it there)
-    s_back = ems.update_factor(0.60, 1.0)
+    s_back = ems.update_factor(0.5 + e, 1.0, v)
     assert s_back < ems.s_max
 
 

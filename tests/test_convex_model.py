@@ -11,7 +11,7 @@ from scipy.optimize import lsq_linear
 
 from hev_ems_ros.cli import main
 from hev_ems_ros.convex_model import (fit_convex_model, fit_max_of_two_quadratics, fit_quadratic_nonneg,
-                                      fit_quadratic_origin_nonneg, fit_report, speed_grid)
+                                      fit_quadratic_origin_nonneg, fit_report, piece_crossings_nm, speed_grid)
 from hev_ems_ros.errors import UserError
 from hev_ems_ros.vehicle import load_vehicle
 from hev_ems_ros.vehicle.maps import Curve, Grid
@@ -281,7 +281,7 @@ def test_two_branch_fit_reproduces_an_exactly_two_branch_map():
 def test_max_of_two_quadratics_never_worse_than_one():
     rng = np.random.default_rng(5)
     x = np.sort(rng.uniform(0.0, 100.0, size=(15, 40)), axis=1)
-    y = 2000.0 + 50.0 * x + np.where(x > 70.0, 30.0 * (x - 70.0) ** 1.5, 0.0) + rng.normal(0.0, 20.0, x.shape)
+    y = 2000.0 + 50.0 * x + 30.0 * np.maximum(x - 70.0, 0.0) ** 1.5 + rng.normal(0.0, 20.0, x.shape)
     two = fit_max_of_two_quadratics(x, y)
     one = fit_quadratic_nonneg(x, y)
     assert np.all(two[:, :, 2] >= 0.0)
@@ -338,23 +338,130 @@ def test_bad_parameters_raise_user_error():
         fit_convex_model(v, n_torques=2)
 
 
+def _table_rows(out: str, header_start: str) -> tuple[list[str], list[list[str]]]:
+    """The header (split on 2+ spaces) and the numeric rows of the table whose header starts with ``header_start``."""
+    import re
+
+    lines = out.splitlines()
+    i = next(k for k, line in enumerate(lines) if line.strip().startswith(header_start))
+    header = re.split(r"\s{2,}", lines[i].strip())
+    rows = []
+    for line in lines[i + 1:]:
+        if not line.strip()[:1].isdigit():
+            break
+        rows.append(re.split(r"\s{2,}", line.strip()))
+    return header, rows
+
+
 @needs_insight
-def test_cli_table_json_plot(capsys, tmp_path):
+def test_cli_two_branch_table_shows_pieces_and_both_errors(capsys):
+    """Default fit (two_branch): the fuel pieces with their crossing torque, the electric branches, the error
+    of the model used and the paper quadratic's error side by side, consistent with the JSON."""
     assert main(["fit", "--vehicle", str(INSIGHT)]) == 0
     out = capsys.readouterr().out
-    assert "a2 W/Nm2" in out and "max rel err" in out
+    assert "fit two_branch" in out
+    f_head, f_rows = _table_rows(out, "speed rpm  T_max Nm  q1 c0 W")
+    assert f_head == ["speed rpm", "T_max Nm", "q1 c0 W", "q1 c1 W/Nm", "q1 c2 W/Nm2", "q2 c0 W", "q2 c1 W/Nm",
+                      "q2 c2 W/Nm2", "cross at Nm", "model err %", "paper quadratic err %"]
+    e_head, e_rows = _table_rows(out, "speed rpm  T_min Nm")
+    assert e_head == ["speed rpm", "T_min Nm", "T_max Nm", "gen c1 W/Nm", "gen c2 W/Nm2", "mot c1 W/Nm",
+                      "mot c2 W/Nm2", "model err %", "paper quadratic err %"]
+    assert len(f_rows) == len(e_rows) == 10
+    assert "model used (two_branch)" in out and "paper quadratic (Eq. 25)" in out and "paper quadratic (Eq. 26)" in out
+
+    assert main(["fit", "--vehicle", str(INSIGHT), "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    v = load_vehicle(INSIGHT)
+    m = fit_convex_model(v)
+    paper = fit_convex_model(v, fuel_fit="quadratic", electric_fit="quadratic")
+    assert data["fit"]["fuel_fit"] == data["fit"]["electric_fit"] == "two_branch"
+    n = len(data["model"]["speeds_radps"])
+    fp, ep = np.array(data["model"]["fuel_pieces"]), np.array(data["model"]["electric_pieces"])
+    assert fp.shape == (2, n, 3) and ep.shape == (2, n, 3)
+    np.testing.assert_allclose(fp, m.fuel_pieces)
+    np.testing.assert_allclose(data["model"]["a2"], paper.a2)  # a0..b2 stay the paper's quadratics
+    # the errors: of the model used, and of the paper's quadratics (the same as fitting "quadratic")
+    assert data["report"]["fuel_max_rel_err_overall"] == pytest.approx(fit_report(m, v).fuel_max_rel_err_overall)
+    ref = fit_report(paper, v)
+    for key in ("fuel_max_rel_err_overall", "elec_max_rel_err_overall", "fuel_rms_w_overall", "elec_rms_w_overall"):
+        assert data["report_paper_quadratic"][key] == pytest.approx(getattr(ref, key))
+    assert data["report"]["fuel_rms_w_overall"] < 0.7 * data["report_paper_quadratic"]["fuel_rms_w_overall"]
+    # crossings: inside (0, T_max), the two pieces equal there, the max changing piece
+    cross = data["fuel_crossing_torque_nm"]
+    assert len(cross) == n and sum(1 for c in cross if c) > n // 2
+    for k, c in enumerate(cross):
+        for t in c or []:
+            assert 0.0 < t < data["model"]["engine_torque_max_nm"][k]
+            q = fp[:, k, 0] + t * (fp[:, k, 1] + fp[:, k, 2] * t)
+            assert q[0] == pytest.approx(q[1], rel=1e-9)
+    # the text table shows the same numbers (a shown row, matched by its speed)
+    by_rpm = {round(w / 0.10471975511965977): k for k, w in enumerate(data["model"]["speeds_radps"])}
+    at_node = np.array(data["report"]["at_node"])
+    f_node = np.array(data["report"]["fuel_max_rel_err"], dtype=float)[at_node]
+    p_node = np.array(data["report_paper_quadratic"]["fuel_max_rel_err"], dtype=float)[at_node]
+    e_node = np.array(data["report"]["elec_max_rel_err"], dtype=float)[at_node]
+    checked = 0
+    for row, erow in zip(f_rows, e_rows):
+        k = by_rpm[int(row[0])]
+        assert float(row[2]) == pytest.approx(fp[0, k, 0], abs=0.06) and float(row[6]) == pytest.approx(fp[1, k, 1],
+                                                                                                           abs=0.006)
+        assert float(erow[5]) == pytest.approx(ep[1, k, 1], abs=0.006)  # motoring c1
+        if row[9] != "-":
+            assert float(row[9]) == pytest.approx(100 * f_node[k], abs=0.006)
+            assert float(row[10]) == pytest.approx(100 * p_node[k], abs=0.006)
+            assert float(erow[7]) == pytest.approx(100 * e_node[k], abs=0.006)
+            checked += 1
+        if cross[k]:
+            assert float(row[8].split(",")[0]) == pytest.approx(cross[k][0], abs=0.06)
+    assert checked >= 4
+
+
+@needs_insight
+def test_cli_quadratic_fit_json_and_plot(capsys, tmp_path):
+    """--fit quadratic: the paper's model is the model used (one table a0..b2, no reference column)."""
+    assert main(["fit", "--vehicle", str(INSIGHT), "--fit", "quadratic"]) == 0
+    out = capsys.readouterr().out
+    assert "a2 W/Nm2" in out and "max rel err" in out and "paper quadratic err %" not in out
     assert len([line for line in out.splitlines() if line.strip()[:1].isdigit()]) == 10
     png = tmp_path / "fit.png"
-    assert main(["fit", "--vehicle", str(INSIGHT), "--json", "--plot", str(png), "--soe-ref", "0.4"]) == 0
+    assert main(["fit", "--vehicle", str(INSIGHT), "--fit", "quadratic", "--json", "--plot", str(png),
+                 "--soe-ref", "0.4"]) == 0
     data = json.loads(capsys.readouterr().out)
-    assert data["model"]["soe_ref"] == 0.4
+    assert data["fit"]["fuel_fit"] == "quadratic" and data["model"]["soe_ref"] == 0.4
     assert len(data["model"]["a2"]) == len(data["model"]["speeds_radps"])
     assert min(data["model"]["a2"]) >= 0.0
+    assert np.array(data["model"]["fuel_pieces"]).shape == (1, len(data["model"]["a2"]), 3)
+    assert all(c is None for c in data["fuel_crossing_torque_nm"])
+    assert data["report"] == data["report_paper_quadratic"]
     assert data["report"]["fuel_max_rel_err_overall"] < 0.10
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20000
 
 
+def test_cli_default_vehicle_two_branch_plot(capsys, tmp_path):
+    png = tmp_path / "fit.png"
+    assert main(["fit", "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "paper quadratic err %" in out and f"plot written to {png}" in out
+    assert png.is_file() and png.stat().st_size > 20000
+
+
+def test_piece_crossings():
+    def pieces(*qs):
+        return np.array([[q] for q in qs], dtype=float)  # (pieces, 1 node, 3)
+
+    one = np.array([0.0]), np.array([100.0])
+    assert piece_crossings_nm(pieces([100, 10, 0], [-500, 20, 0]), *one) == [[pytest.approx(60.0)]]
+    assert piece_crossings_nm(pieces([100, 10, 0], [-500, 20, 0]), np.array([0.0]), np.array([50.0])) == [[]]
+    assert piece_crossings_nm(pieces([0, 0, 1], [-200, 30, 0]), *one) == [[pytest.approx(10.0), pytest.approx(20.0)]]
+    assert piece_crossings_nm(pieces([1, 2, 3], [1, 2, 3]), *one) == [None]
+    assert piece_crossings_nm(pieces([1, 2, 3]), *one) == [None]
+    assert piece_crossings_nm(pieces([0, 0, 1], [0, 0, 0]), *one) == [[]]  # tangent at 0: no change of piece
+
+
 def test_cli_errors_exit_2(capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", "--fit", "cubic"])
+    assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err
     assert main(["fit", "--vehicle", str(tmp_path / "missing.yaml")]) == 2
     assert main(["fit", "--vehicle", "no_such_vehicle"]) == 2
     assert main(["fit", "--soe-ref", "2"]) == 2

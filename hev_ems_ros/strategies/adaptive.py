@@ -313,6 +313,11 @@ class _FastRule(ScalarPmpRule):
 
         self._ft = [[table(c) for c in pc] for pc in self.fpieces]
         self._et = [[table(c) for c in pc] for pc in self.epieces]
+        # the 2 x 2 fast path: the twelve coefficient tables in one flat list (fuel a, fuel b, elec a, elec b)
+        flat = [tab for pc in self._ft + self._et for tab in pc]
+        self._flat_ys = [tab[0] for tab in flat]
+        self._flat_sl = [tab[1] for tab in flat]
+        self._last_w, self._last_ep = math.nan, None
         # one-entry memo of the limit curves: the status checks ask again for the same speed
         self._m_lo, self._m_hi, self._t_eng = _memo1(self._m_lo), _memo1(self._m_hi), _memo1(self._t_eng)
 
@@ -337,6 +342,10 @@ class _FastRule(ScalarPmpRule):
 
     def electric_power_fit(self, w: float, te: float) -> float:
         """The model's P_e at machine torque te, shaft speed w (max of the electric pieces)."""
+        if w == self._last_w and self._last_ep is not None:
+            ea0, ea1, ea2, eb0, eb1, eb2 = self._last_ep
+            he, hm = ea0 + te * (ea1 + ea2 * te), eb0 + te * (eb1 + eb2 * te)
+            return hm if hm > he else he
         i, u = self._locate(w)
         at = self._at
         return self._pmax([(at(c0, i, u), at(c1, i, u), at(c2, i, u)) for c0, c1, c2 in self._et], te)
@@ -347,15 +356,17 @@ class _FastRule(ScalarPmpRule):
             return super()._decide_multi(w, t_dem, gear, s, engine_onoff, p_lo, p_hi)
         k, pa = self.k, self.p_aux
         i, u = self._locate(w)
-        at = self._at
         can_drive = gear > 0 and 0.0 < w <= self.w_max
-        (ta0, ta1, ta2), (tb0, tb1, tb2) = self._ft
-        (ua0, ua1, ua2), (ub0, ub1, ub2) = self._et
-        fa0 = at(ta0, i, u) if can_drive else self.fc0_idle[0]
-        fb0 = at(tb0, i, u) if can_drive else self.fc0_idle[1]
-        fa1, fa2, fb1, fb2 = at(ta1, i, u), at(ta2, i, u), at(tb1, i, u), at(tb2, i, u)
-        ea0, ea1, ea2 = at(ua0, i, u), at(ua1, i, u), at(ua2, i, u)
-        eb0, eb1, eb2 = at(ub0, i, u), at(ub1, i, u), at(ub2, i, u)
+        if i == -1:
+            c = [ys[0] for ys in self._flat_ys]
+        elif i == -2:
+            c = [ys[-1] for ys in self._flat_ys]
+        else:
+            c = [sl[i] * u + ys[i] for ys, sl in zip(self._flat_ys, self._flat_sl)]
+        fa0, fa1, fa2, fb0, fb1, fb2, ea0, ea1, ea2, eb0, eb1, eb2 = c
+        if not can_drive:
+            fa0, fb0 = self.fc0_idle
+        self._last_w, self._last_ep = w, (ea0, ea1, ea2, eb0, eb1, eb2)
         w_e = k * w
         if w_e > self.wm_max:
             m_lo = m_hi = 0.0
@@ -421,9 +432,13 @@ class _FastRule(ScalarPmpRule):
 
 
 def _finite(*values: float) -> bool:
+    """All values are finite numbers (int, float, numpy scalars; not strings or None)."""
     try:
-        return all(math.isfinite(float(v)) for v in values)
-    except (TypeError, ValueError):
+        for v in values:
+            if not math.isfinite(v):
+                return False
+        return True
+    except TypeError:
         return False
 
 

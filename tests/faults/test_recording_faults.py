@@ -23,10 +23,10 @@ import pytest
 pytest.importorskip("rclpy")
 pytest.importorskip("hev_ems_msgs")
 
-from hev_ems_ros import cli, ros_env  # noqa: E402
-from hev_ems_ros.bag import BagReader, BagWriter  # noqa: E402
-from hev_ems_ros.cycles import load_cycle  # noqa: E402
-from hev_ems_ros.errors import UserError  # noqa: E402
+from hev_ems_ros import cli, ros_env
+from hev_ems_ros.bag import BagReader, BagWriter
+from hev_ems_ros.cycles import load_cycle
+from hev_ems_ros.errors import UserError
 
 REPO = Path(__file__).resolve().parents[2]
 CASE = "Recordings (ROS closed loop)"
@@ -156,7 +156,7 @@ def test_unwritable_bag_path_is_reported_before_the_run(tmp_path, monkeypatch, c
     (tmp_path / "dir.mcap").mkdir()
     for path in (tmp_path / "file" / "run.mcap", tmp_path / "dir.mcap", Path("/proc/hev-ems-test/run.mcap")):
         for extra in ([], ["--processes"]):
-            rc, out, err = run_cli(capsys, ["run", "--max-steps", "5", "--bag", str(path), "--no-check", *extra])
+            rc, _, err = run_cli(capsys, ["run", "--max-steps", "5", "--bag", str(path), "--no-check", *extra])
             lines = err.strip().splitlines()
             assert rc == 2 and len(lines) == 1 and str(path) in lines[0] and "cannot write bag" in lines[0], err
             assert "Traceback" not in err

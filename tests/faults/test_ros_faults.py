@@ -18,12 +18,12 @@ import pytest
 pytest.importorskip("rclpy")
 pytest.importorskip("hev_ems_msgs")
 
-from hev_ems_ros import ros_env  # noqa: E402
-from hev_ems_ros.cycles import compute_demand, load_cycle  # noqa: E402
-from hev_ems_ros.errors import UserError  # noqa: E402
-from hev_ems_ros.plant import FALLBACK, MOTOR_TORQUE, SATURATION_FLAGS  # noqa: E402
-from hev_ems_ros.strategies.adaptive import OnlineEms  # noqa: E402
-from hev_ems_ros.vehicle import load_vehicle  # noqa: E402
+from hev_ems_ros import ros_env
+from hev_ems_ros.cycles import compute_demand, load_cycle
+from hev_ems_ros.errors import UserError
+from hev_ems_ros.plant import FALLBACK, MOTOR_TORQUE, SATURATION_FLAGS
+from hev_ems_ros.strategies.adaptive import OnlineEms
+from hev_ems_ros.vehicle import load_vehicle
 
 HERE = Path(__file__).resolve().parent
 STEPS = 100
@@ -184,7 +184,7 @@ def test_silent_and_late_ems_fall_back_and_recover(rclpy_context, vehicle, nedc,
     for k in (23, 50, 51, 52, 60):
         assert_fallback_split_applied(vehicle, demand, states, k)
     for k in (22, 24, 53, 61, 99):  # back to the EMS: its own split applied
-        on, ti, te, tb = ems.sent[k]
+        te = ems.sent[k][2]
         assert not states[k].flags & FALLBACK
         assert states[k].motor_torque_nm == pytest.approx(te, abs=1e-9)
     assert all(s.demand_met for s in states)
@@ -204,7 +204,7 @@ def test_silent_and_late_ems_fall_back_and_recover(rclpy_context, vehicle, nedc,
 def test_wrong_step_duplicate_and_out_of_order_replies_are_ignored(rclpy_context, vehicle, nedc, capfd):
     script = {12: "duplicate", 13: "old", 14: "wrong_then_ok", 16: "wrong_only"}
     script.update({k: "duplicate" for k in range(60, 75)})
-    summary, states, diags, ems = run_scripted(rclpy_context, vehicle, nedc, script)
+    summary, states, _, ems = run_scripted(rclpy_context, vehicle, nedc, script)
     assert summary.complete and [s.step for s in states] == list(range(STEPS))
     assert summary.duplicate_replies == 17 and summary.wrong_step_replies == 2 and summary.late_replies == 0
     assert summary.ignored_replies == 19
@@ -225,7 +225,7 @@ def test_wrong_step_duplicate_and_out_of_order_replies_are_ignored(rclpy_context
                    "is applied, saturated and flagged by the plant; every step's demand is met")
 def test_invalid_replies_are_replaced_by_the_fallback(rclpy_context, vehicle, nedc, demand):
     script = {11: "nan", 49: "unbalanced", 55: "beyond", 15: "excess"}
-    summary, states, diags, ems = run_scripted(rclpy_context, vehicle, nedc, script)
+    summary, states, _, _ = run_scripted(rclpy_context, vehicle, nedc, script)
     assert summary.complete and [s.step for s in states] == list(range(STEPS))
     assert fallback_steps(states) == [11, 49, 55]
     assert summary.invalid_replies == 3 and summary.fallbacks == 3 and summary.timeouts == 0
@@ -405,7 +405,7 @@ def test_ems_node_rejects_bad_parameters_at_start(rclpy_context, vehicle, capsys
              ([Parameter("s_min_rel", value=1.0), Parameter("s_max_rel", value=1.0)], ("s_min_rel", "below")),
              ([Parameter("strategy", value="magic")], ("strategy", "magic", "unknown"))]
     for overrides, words in cases:
-        with pytest.raises(Exception) as info:  # noqa: PT011 (rclpy's or ours: the message matters)
+        with pytest.raises(Exception) as info:
             ems_node.EmsNode(context=rclpy_context, vehicle=vehicle, parameter_overrides=overrides)
         for w in words:
             assert w in str(info.value), (w, str(info.value))
