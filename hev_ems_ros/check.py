@@ -89,11 +89,23 @@ def _by_step(cols: dict[str, np.ndarray], first: bool) -> dict[int, int]:
 
 
 def load_recording(path: str | Path) -> Recording:
-    """Read a bag of ``hev-ems run`` and rebuild everything ``check``/``replay`` need."""
+    """Read a bag of ``hev-ems run`` and rebuild everything ``check``/``replay`` need.
+
+    Every user error names the bag: what is wrong inside a recording (a damaged vehicle file, an
+    impossible initial SoE) is the bag's problem, not a file the user gave directly.
+    """
+    try:
+        return _load_recording(Path(path))
+    except UserError as exc:
+        if str(exc).startswith(f"bag {path}") or str(exc).startswith(str(path)):
+            raise
+        raise UserError(f"bag {path}: {exc}") from None
+
+
+def _load_recording(path: Path) -> Recording:
     from .cycles import compute_demand, read_cycle_csv
     from .vehicle import load_vehicle_from_files
 
-    path = Path(path)
     reader = BagReader(path)
     info = reader.run_info()
     reader.require_topics(ros_env.TOPIC_DEMAND, ros_env.TOPIC_STATE)
