@@ -107,8 +107,8 @@ def _load_recording(path: Path) -> Recording:
     from .vehicle import load_vehicle_from_files
 
     reader = BagReader(path)
+    reader.require_topics(ros_env.TOPIC_DEMAND, ros_env.TOPIC_STATE)  # first: says which topics it has
     info = reader.run_info()
-    reader.require_topics(ros_env.TOPIC_DEMAND, ros_env.TOPIC_STATE)
     if not info.vehicle_main:
         raise UserError(f"bag {path}: the vehicle YAML is not among its attachments")
     with tempfile.TemporaryDirectory(prefix="hev-ems-check-") as tmp:

@@ -144,10 +144,11 @@ def test_check_of_a_file_that_is_not_a_recording(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "junk.mcap" in err and "Traceback" not in err
     other = REPO.parent / "shared" / "bags" / "talker.mcap"
-    if other.is_file():  # a rosbag2 recording of something else: no run information
+    if other.is_file():  # a rosbag2 recording of something else: it says which topics it has instead
         shutil.copy(other, tmp_path / "talker.mcap")
         assert cli.main(["check", str(tmp_path / "talker.mcap")]) == 2
-        assert "run information" in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert "has no /hev/demand topic" in err and "/topic (std_msgs/msg/String)" in err
 
 
 def test_applied_controls_use_the_state_on_fallback_steps(reference):
