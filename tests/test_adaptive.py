@@ -340,3 +340,97 @@ def test_closed_loop_keeps_the_window_and_ends_near_the_start(vehicle, model, tu
     assert score.feasible and log.count(FALLBACK) == 0
     assert np.all(np.isfinite(log.equivalence_factor))
     assert len(res) == demand.steps
+
+
+# -- the flattened decide (_decide_fast) against the straightforward one (_decide_reference) ----------
+
+
+def _fields(d: Decision) -> tuple:
+    return (d.engine_on, d.engine_torque_nm, d.motor_torque_nm, d.brake_torque_nm, d.equivalence_factor, d.status)
+
+
+def _same(a: Decision, b: Decision) -> bool:
+    """Bit for bit (NaN equal to NaN; the sign of zero counts)."""
+    return all(x == y or (x != x and y != y) for x, y in zip(_fields(a), _fields(b))) and \
+        all(math.copysign(1.0, x) == math.copysign(1.0, y) for x, y in zip(_fields(a)[1:5], _fields(b)[1:5]))
+
+
+def _pair(veh, mdl, mode="adaptive", **params):
+    fast = OnlineEms(veh, mode, params, model=mdl)
+    ref = OnlineEms(veh, mode, params, model=mdl, tuning=fast.tuning)
+    ref._fz = None  # every step through _decide_reference
+    assert fast._fz is not None  # the fast path applies to the bundled vehicles
+    return fast, ref
+
+
+def _vehicles(vehicle, model, shared_dir):
+    out = [(vehicle, model)]
+    insight = shared_dir / "vehicles" / "vehicle_insight.yaml"
+    if insight.is_file():
+        other = load_vehicle(insight)
+        out.append((other, fit_convex_model(other)))
+    return out
+
+
+@pytest.mark.parametrize("mode, params", [
+    ("adaptive", {}),
+    ("fixed", {}),
+    ("adaptive", {"engine_onoff": False, "battery_margin": 0.0, "integral_time_s": 50.0}),
+    ("adaptive", {"guard_band_soe": 0.2, "guard_gain": 5.0, "regen_anticipation": 0.0, "gain_schedule": False}),
+])
+def test_fast_decide_is_the_reference_decide_bit_for_bit(vehicle, model, shared_dir, mode, params, monkeypatch):
+    """Random steps (speeds on and between the model's nodes, beyond the engine and machine limits,
+    standstill, neutral, braking, SoE at and near its limits, short steps that shrink the battery window so
+    the near-limit re-decision runs, a few invalid inputs) through a fast and a reference EMS in step."""
+    rng = np.random.default_rng(11)
+    split, calls = OnlineEms._fast_split, [0]
+
+    def counted(*args):
+        calls[0] += 1
+        return split(*args)
+
+    monkeypatch.setattr(OnlineEms, "_fast_split", staticmethod(counted))
+    for veh, mdl in _vehicles(vehicle, model, shared_dir):
+        fast, ref = _pair(veh, mdl, mode, **params)
+        lo, hi = veh.battery.soe_limits
+        nodes = [float(x) for x in mdl.speeds_radps]
+        w_top = 1.1 * max(nodes[-1], veh.engine.max_speed_radps, veh.machine.max_speed_radps
+                          / veh.machine.speed_ratio_to_engine)
+        fast.reset(0.5), ref.reset(0.5)
+        calls[0] = 0
+        for k in range(1500):
+            w = float(rng.choice([0.0, rng.uniform(0.0, w_top), rng.choice(nodes), rng.uniform(0.0, 60.0)]))
+            t = float(rng.choice([0.0, rng.uniform(-300.0, 300.0), rng.uniform(-30.0, 60.0)]))
+            soe = float(rng.choice([rng.uniform(lo, hi), lo + rng.uniform(0.0, 0.003), hi - rng.uniform(0.0, 0.003),
+                                    lo, hi]))
+            dt = float(rng.choice([1.0, 0.1, 0.01]))
+            gear = int(rng.integers(0, veh.transmission.n_gears + 1))
+            v = float(rng.choice([0.0, rng.uniform(0.0, 45.0), math.nan]))
+            if rng.random() < 0.02:
+                soe = float(rng.choice([math.nan, lo - 0.01, hi + 0.01]))
+            a, b = fast.decide(k, dt, w, t, gear, soe, v), ref.decide(k, dt, w, t, gear, soe, v)
+            assert _same(a, b), (k, w, t, gear, soe, dt, v, a, b)
+            assert (fast.integral, fast.s, fast.steps) == (ref.integral, ref.s, ref.steps)
+        fallbacks = 1500 - fast.steps
+        assert 0 < fallbacks < 100  # a few invalid steps went to the reference path (fallback)
+        assert calls[0] > fast.steps  # the near-limit re-decision ran on some steps
+
+
+def test_fast_decide_is_the_reference_decide_in_closed_loop(vehicle, model, shared_dir):
+    """Whole cycles on the plant: every decision (and so the SoE trajectory) the same, bit for bit."""
+    for veh, mdl in _vehicles(vehicle, model, shared_dir):
+        fast, ref = _pair(veh, mdl)
+        for cycle in ("wltc_class3b", "artemis_urban"):
+            demand = compute_demand(load_cycle(cycle), veh)
+            a, b = simulate_online(veh, demand, fast)[2], simulate_online(veh, demand, ref)[2]
+            for name in ("engine_on", "engine_torque_nm", "motor_torque_nm", "brake_torque_nm", "equivalence_factor",
+                         "status"):
+                assert np.array_equal(getattr(a, name), getattr(b, name)), (veh.name, cycle, name)
+
+
+def test_non_float_inputs_take_the_reference_path(ems):
+    """numpy scalars and ints are accepted as before (the reference path converts them)."""
+    a = ems.decide(0, np.float64(1.0), np.float64(150.0), np.float64(60.0), np.int64(3), np.float64(0.5), 10)
+    ems.reset(0.5)
+    b = ems.decide(0, 1.0, 150.0, 60.0, 3, 0.5, 10.0)
+    assert _same(a, b)

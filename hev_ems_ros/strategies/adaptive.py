@@ -8,7 +8,9 @@ Modes
   e pushes it further) and |I| <= s_max - s_min. target(v) = SoE_target - c R(v): lowered at speed by
   the SoE a stop would regain. The decision is then the PMP rule (``ScalarPmpRule``, here its faster
   bit-identical ``_FastRule``) at s_k with the plant's battery power window at the measured SoE
-  (less a margin).
+  (less a margin). ``OnlineEms.decide`` runs all of that flattened (``_decide_fast``: tables looked up
+  once per step, no per-step allocations beyond the Decision) for valid float inputs; anything else takes
+  ``_decide_reference``, the straightforward composition. Tests pin the two together bit for bit.
 - ``fixed``: the same rule at a constant s (``s_fixed``, default s0), no SoE guard.
 - ``plan``: the controls of an offline plan (a StrategyResult or Controls), by step index.
 
@@ -46,7 +48,7 @@ from ..convex_model import ConvexModel, fit_convex_model
 from ..cycles import Cycle, _shaft_torque, compute_demand, default_shift_rule
 from ..errors import SolverError, UserError
 from ..plant import Controls, _ScalarPack
-from ..vehicle.maps import interp_scalar
+from ..vehicle.maps import Curve, interp_scalar
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
 from .pmp import ScalarPmpRule, _SoeModel, decide_steps, prepare_steps, solve_equivalence_factor
@@ -442,6 +444,26 @@ def _finite(*values: float) -> bool:
         return False
 
 
+def _cells(xs: list[float], *ys_lists: list[float]) -> list[tuple[float, ...]]:
+    """Per cell i of the grid ``xs``: (xs[i], dx_i, y[i], dy_i for each y list), the exact operands of
+    ``interp_scalar`` (f = (x - xs[i]) / dx_i; y[i] + dy_i f), computed once."""
+    out = []
+    for i in range(len(xs) - 1):
+        row = [xs[i], xs[i + 1] - xs[i]]
+        for ys in ys_lists:
+            row += [ys[i], ys[i + 1] - ys[i]]
+        out.append(tuple(row))
+    return out
+
+
+def _curve_table(curve) -> tuple | None:
+    """(xs, first x, last x, first y, last y, cells) of a ``Curve`` whose ``scalar`` is ``interp_scalar``."""
+    if type(curve) is not Curve or len(curve._xl) < 2:
+        return None
+    xs, ys = list(curve._xl), list(curve._yl)
+    return xs, xs[0], xs[-1], ys[0], ys[-1], _cells(xs, ys)
+
+
 class OnlineEms:
     """The online EMS (ROS-free). See the module docstring and docs/ONLINE_EMS.md."""
 
@@ -486,6 +508,7 @@ class OnlineEms:
         self.params = {k: d for k, (d, _, _) in PARAMETERS.items()}
         self.set_params(params or {})
         self.reset(0.5)
+        self._fz = self._fast_tables()  # None: every step takes the reference path (``_decide_reference``)
 
     # -- parameters -------------------------------------------------------------------------------
 
@@ -517,6 +540,8 @@ class OnlineEms:
             self._kp_y = [e_j / (max(float(g), g_floor) * tau) for g in self.tuning.gain_sensitivity_w]
         else:
             self._kp_v, self._kp_y = [0.0, 1.0], [self.kp, self.kp]
+        self._kp_tab = (self._kp_v, self._kp_v[0], self._kp_v[-1], self._kp_y[0], self._kp_y[-1],
+                        _cells(self._kp_v, self._kp_y))
         self.band = float(p["guard_band_soe"])
         self.guard_gain = float(p["guard_gain"])
         self.margin = float(p["battery_margin"])
@@ -582,16 +607,344 @@ class OnlineEms:
 
     # -- decisions ------------------------------------------------------------------------------
 
-    def _valid(self, dt_s, w, t, gear, soe) -> bool:
-        if not _finite(dt_s, w, t, soe) or dt_s <= 0.0 or w < 0.0:
-            return False
-        if isinstance(gear, bool) or not isinstance(gear, (int, np.integer)) or not 0 <= gear <= self._n_gears:
-            return False
-        return self._soe_lo - 1e-6 <= soe <= self._soe_hi + 1e-6
-
     def decide(self, step: int, dt_s: float, shaft_speed_radps: float, shaft_torque_nm: float, gear: int,
                soe: float, vehicle_speed_mps: float = 0.0, vehicle_accel_mps2: float = 0.0) -> Decision:
-        """The split for this step from this step's message only (vehicle speed/accel are not used)."""
+        """The split for this step from this step's message only (vehicle speed/accel are not used).
+
+        Valid Python floats/int in mode adaptive or fixed take ``_decide_fast``; everything else (numpy
+        scalars, invalid inputs, mode plan, other model shapes) ``_decide_reference``. Both give the same
+        decision bit for bit (tests pin them together)."""
+        fz = self._fz
+        if (fz is not None and type(shaft_speed_radps) is float and type(shaft_torque_nm) is float
+                and type(dt_s) is float and type(soe) is float and type(gear) is int
+                and type(vehicle_speed_mps) is float and dt_s > 0.0 and dt_s - dt_s == 0.0
+                and shaft_speed_radps >= 0.0 and shaft_speed_radps - shaft_speed_radps == 0.0
+                and shaft_torque_nm - shaft_torque_nm == 0.0 and 0 <= gear <= self._n_gears
+                and fz[0] <= soe <= fz[1]):
+            return self._decide_fast(fz, dt_s, shaft_speed_radps, shaft_torque_nm, gear, soe, vehicle_speed_mps)
+        return self._decide_reference(step, dt_s, shaft_speed_radps, shaft_torque_nm, gear, soe, vehicle_speed_mps,
+                                      vehicle_accel_mps2)
+
+    def _fast_tables(self) -> tuple | None:
+        """Constants of ``_decide_fast`` (vehicle and model only; parameters are read at each step), or None
+        when it does not apply (mode plan, not two fuel and two electric pieces, limits not plain curves)."""
+        r, veh = self.rule, self.vehicle
+        if self.mode == "plan" or not r.multi or len(r._ft) != 2 or len(r._et) != 2 or not r._vehicle:
+            return None
+        m_lo = _curve_table(veh.machine.min_torque)
+        m_hi = _curve_table(veh.machine.max_torque)
+        t_eng = _curve_table(veh.engine.max_torque)
+        if m_lo is None or m_hi is None or t_eng is None or len(r.sp) < 2 or len(self._regen_v) < 2:
+            return None
+        # the reference path's status checks use the vehicle's values, the rule the model's: the same here
+        if (r.k != self._k or r.wm_max != self._wm_max or r.w_idle != self._w_idle or r.w_max != self._w_max):
+            return None
+        pk = self._pack
+        if len(pk.soc) < 2:
+            return None
+        xs = r.sp
+        ys, sl = r._flat_ys, r._flat_sl
+        model_cells = [(tuple(y[i] for y in ys), tuple(s_[i] for s_ in sl)) for i in range(len(xs) - 1)]
+        regen = (self._regen_v, self._regen_v[0], self._regen_v[-1], self._regen_soe[0], self._regen_soe[-1],
+                 _cells(self._regen_v, self._regen_soe))
+        pack = (pk.soc, pk.soc[0], pk.soc[-1], (pk.ocv[0], pk.r_dis[0], pk.r_chg[0]),
+                (pk.ocv[-1], pk.r_dis[-1], pk.r_chg[-1]), _cells(pk.soc, pk.ocv, pk.r_dis, pk.r_chg),
+                pk.v_min, pk.v_max, pk.lo, pk.hi, pk.e_max)
+        return (self._soe_lo - 1e-6, self._soe_hi + 1e-6, r.k, r.p_aux, xs, xs[0], xs[-1],
+                tuple(y[0] for y in ys), tuple(y[-1] for y in ys), model_cells, tuple(r.fc0_idle),
+                r.w_idle, r.w_max, r.wm_max, m_lo, m_hi, t_eng, regen, pack)
+
+    def _decide_fast(self, fz: tuple, dt_s: float, w: float, t: float, gear: int, soe: float, v: float) -> Decision:
+        """``_decide_reference`` for valid float inputs, modes adaptive/fixed, two fuel and two electric
+        pieces, flattened: every table lookup done once (one bisection per grid, interpolation operands
+        precomputed), ``min``/``max`` of two floats written as the equivalent comparisons (the same
+        result for every float, NaN and signed zero included), the H of the engine-on optimum reused.
+        The same operations on the same numbers as ``update_factor`` + ``_window`` + ``_FastRule.decide``
+        + ``_p_fit`` + ``_status``: the same decision bit for bit."""
+        (_, _, k, pa, xs, x0, xn, y_first, y_last, model_cells, fc0_idle, w_idle, w_max, wm_max,
+         m_lo_t, m_hi_t, t_eng_t, regen_t, pack_t) = fz
+        self.steps += 1
+        if v - v != 0.0:  # not finite
+            v = 0.0
+        # -- the equivalence factor (update_factor: target_at, kp_at, clamp, conditional integration, guard)
+        if self.mode == "adaptive":
+            rg = self.regen_gain
+            if rg <= 0.0 or not v > 0.0:
+                tgt = self.soe_target
+            else:
+                gx, g0, gn, gy0, gyn, gc = regen_t
+                if v <= g0:
+                    rv = gy0
+                elif v >= gn:
+                    rv = gyn
+                else:
+                    c = gc[bisect_right(gx, v) - 1]
+                    rv = c[2] + c[3] * ((v - c[0]) / c[1])
+                tgt = self.soe_target - rg * rv
+            e = tgt - soe
+            gx, g0, gn, gy0, gyn, gc = self._kp_tab
+            if v <= g0:
+                kp = gy0
+            elif v >= gn:
+                kp = gyn
+            else:
+                c = gc[bisect_right(gx, v) - 1]
+                kp = c[2] + c[3] * ((v - c[0]) / c[1])
+            s_min, s_max = self.s_min, self.s_max
+            s_raw = self.s0 + kp * e + self.integral
+            s = s_min if s_min > s_raw else s_raw
+            if s_max < s:
+                s = s_max
+            inv_ti = self._inv_ti
+            if inv_ti > 0.0 and not ((s_raw >= s_max and e > 0.0) or (s_raw <= s_min and e < 0.0)):
+                span = s_max - s_min
+                x = self.integral + kp * inv_ti * e * dt_s
+                neg = -span
+                if neg > x:
+                    x = neg
+                self.integral = span if span < x else x
+            band = self.band
+            if soe <= self._soe_lo + band or soe >= self._soe_hi - band:  # inside a guard band: the guard
+                s = self.guard(s, soe)
+        else:
+            s = self.s_fixed
+        self.s = s
+        # -- the plant's battery power window at the measured SoE (_ScalarPack.power_bounds), less the margin
+        bx, b0_, bn, y_lo, y_hi, bc, v_min, v_max, soe_min, soe_max, e_max = pack_t
+        if soe <= b0_:
+            ocv, r_d, r_c = y_lo
+        elif soe >= bn:
+            ocv, r_d, r_c = y_hi
+        else:
+            c = bc[bisect_right(bx, soe) - 1]
+            f = (soe - c[0]) / c[1]
+            ocv, r_d, r_c = c[2] + c[3] * f, c[4] + c[5] * f, c[6] + c[7] * f
+        kk = e_max / (ocv * dt_s)
+        x = (ocv - v_min) / r_d
+        if 0.0 > x:
+            x = 0.0
+        y = ocv / (2.0 * r_d)
+        i_hi_v = y if y < x else x
+        x = (ocv - v_max) / r_c
+        i_lo_v = 0.0 if 0.0 < x else x
+        x = (soe - soe_min) * kk
+        i_hi_s = 0.0 if 0.0 > x else x
+        x = (soe - soe_max) * kk
+        i_lo_s = 0.0 if 0.0 < x else x
+        i_hi = i_hi_s if i_hi_s < i_hi_v else i_hi_v
+        i_lo = i_lo_s if i_lo_s > i_lo_v else i_lo_v
+        pl, ph = ocv * i_lo - r_c * i_lo * i_lo, ocv * i_hi - r_d * i_hi * i_hi
+        m = 1.0 - self.margin
+        p_lo, p_hi = pl * m, ph * m
+        # -- the rule (_FastRule._decide_multi): the model's coefficients at w
+        if w <= x0:
+            fa0, fa1, fa2, fb0, fb1, fb2, ea0, ea1, ea2, eb0, eb1, eb2 = y_first
+        elif w >= xn:
+            fa0, fa1, fa2, fb0, fb1, fb2, ea0, ea1, ea2, eb0, eb1, eb2 = y_last
+        else:
+            i = bisect_right(xs, w) - 1
+            u = w - xs[i]
+            Y, S = model_cells[i]
+            fa0, fa1, fa2 = S[0] * u + Y[0], S[1] * u + Y[1], S[2] * u + Y[2]
+            fb0, fb1, fb2 = S[3] * u + Y[3], S[4] * u + Y[4], S[5] * u + Y[5]
+            ea0, ea1, ea2 = S[6] * u + Y[6], S[7] * u + Y[7], S[8] * u + Y[8]
+            eb0, eb1, eb2 = S[9] * u + Y[9], S[10] * u + Y[10], S[11] * u + Y[11]
+        can_drive = gear > 0 and 0.0 < w <= w_max
+        if not can_drive:
+            fa0, fb0 = fc0_idle
+        w_e = k * w
+        if w_e > wm_max:
+            m_lo_raw = m_hi_raw = m_lo = m_hi = 0.0
+        else:
+            cx, c0, cn, cy0, cyn, cc = m_lo_t
+            if w_e <= c0:
+                m_lo_raw = cy0
+            elif w_e >= cn:
+                m_lo_raw = cyn
+            else:
+                c = cc[bisect_right(cx, w_e) - 1]
+                m_lo_raw = c[2] + c[3] * ((w_e - c[0]) / c[1])
+            cx, c0, cn, cy0, cyn, cc = m_hi_t
+            if w_e <= c0:
+                m_hi_raw = cy0
+            elif w_e >= cn:
+                m_hi_raw = cyn
+            else:
+                c = cc[bisect_right(cx, w_e) - 1]
+                m_hi_raw = c[2] + c[3] * ((w_e - c[0]) / c[1])
+            m_lo = 0.0 if 0.0 < m_lo_raw else m_lo_raw
+            m_hi = 0.0 if 0.0 > m_hi_raw else m_hi_raw
+        if can_drive:
+            x = w_idle if w_idle > w else w
+            wq = w_max if w_max < x else x
+            cx, c0, cn, cy0, cyn, cc = t_eng_t
+            if wq <= c0:
+                t_eng_raw = cy0
+            elif wq >= cn:
+                t_eng_raw = cyn
+            else:
+                c = cc[bisect_right(cx, wq) - 1]
+                t_eng_raw = c[2] + c[3] * ((wq - c[0]) / c[1])
+            ti_max = 0.0 if 0.0 > t_eng_raw else t_eng_raw
+        else:
+            wq = t_eng_raw = math.nan
+            ti_max = 0.0
+        onoff = self.onoff
+        on, ti, te, tb = self._fast_split(k, pa, w, t, gear, s, onoff, p_lo, p_hi, can_drive, m_lo, m_hi, ti_max,
+                                          fa0, fa1, fa2, fb0, fb1, fb2, ea0, ea1, ea2, eb0, eb1, eb2)
+        # the fitted P_batt at te (_p_fit); near a limit check the true machine map, tighten once if needed
+        he, hm = ea0 + te * (ea1 + ea2 * te), eb0 + te * (eb1 + eb2 * te)
+        p_fit = (hm if hm > he else he) + pa
+        if p_fit > NEAR_LIMIT * ph or p_fit < NEAR_LIMIT * pl:
+            p_true = self.vehicle.machine.electric_power_w_scalar(self._k * w, te) + self.rule.p_aux
+            if not pl <= p_true <= ph:
+                err = p_true - p_fit
+                p_lo, p_hi = min(p_lo - min(err, 0.0), 0.0), max(p_hi - max(err, 0.0), 0.0)
+                on, ti, te, tb = self._fast_split(k, pa, w, t, gear, s, onoff, p_lo, p_hi, can_drive, m_lo, m_hi,
+                                                  ti_max, fa0, fa1, fa2, fb0, fb1, fb2, ea0, ea1, ea2, eb0, eb1, eb2)
+                he, hm = ea0 + te * (ea1 + ea2 * te), eb0 + te * (eb1 + eb2 * te)
+                p_fit = (hm if hm > he else he) + pa
+        # -- the status (_status)
+        if w <= 0.0 or gear <= 0:
+            return Decision(on, ti, te, tb, s, OK)
+        at = abs(t)
+        tol = 1e-6 * (at if at > 1.0 else 1.0)
+        if te != 0.0:
+            ae = abs(te)
+            ttol = 1e-6 * (ae if ae > 1.0 else 1.0)
+            if abs(te - m_lo_raw) <= ttol or abs(te - m_hi_raw) <= ttol:
+                return Decision(on, ti, te, tb, s, SATURATED)
+            ah, al = abs(p_hi), abs(p_lo)
+            if abs(p_fit - p_hi) <= 1e-6 * (ah if ah > 1.0 else 1.0) or \
+                    abs(p_fit - p_lo) <= 1e-6 * (al if al > 1.0 else 1.0):
+                return Decision(on, ti, te, tb, s, SATURATED)
+        if t < 0.0:
+            return Decision(on, ti, te, tb, s, SATURATED if tb < -tol else OK)
+        if on and ti > 0.0:  # then the engine can drive (ti <= ti_max = 0 otherwise): t_eng_raw is T_max(wq)
+            if ti >= t_eng_raw - 1e-6 * (t_eng_raw if t_eng_raw > 1.0 else 1.0):
+                return Decision(on, ti, te, tb, s, SATURATED)
+        if k * te + (ti if on else 0.0) + tb < t - tol:
+            return Decision(on, ti, te, tb, s, SATURATED)
+        return Decision(on, ti, te, tb, s, OK)
+
+    @staticmethod
+    def _fast_split(k, pa, w, t_dem, gear, s, engine_onoff, p_lo, p_hi, can_drive, m_lo, m_hi, ti_max,
+                    fa0, fa1, fa2, fb0, fb1, fb2, ea0, ea1, ea2, eb0, eb1, eb2) -> tuple[bool, float, float, float]:
+        """``_FastRule._decide_multi`` (two fuel, two electric pieces) after its table lookups."""
+        inf = math.inf
+        sqrt = math.sqrt
+        a0 = fa0 if fa0 >= fb0 else fb0
+        # battery torque bounds of each electric piece (_piece_bounds / _root), the smaller of each
+        bounds = []
+        for b0, b1, b2 in ((ea0, ea1, ea2), (eb0, eb1, eb2)):
+            x = (p_hi - pa) - b0
+            disc = b1 * b1 + 4.0 * b2 * x
+            denom = b1 + sqrt(0.0 if 0.0 > disc else disc)
+            if disc < 0.0 or denom == 0.0 or (b2 == 0.0 and b1 <= 0.0):
+                hi = inf if (b2 == 0.0 and b1 <= 0.0) else (-b1 / (2.0 * b2) if b2 > 0.0 else inf)
+            else:
+                hi = 2.0 * x / denom
+            x = (p_lo - pa) - b0
+            disc = b1 * b1 + 4.0 * b2 * x
+            denom = b1 + sqrt(0.0 if 0.0 > disc else disc)
+            if disc < 0.0 or denom == 0.0 or (b2 == 0.0 and b1 <= 0.0):
+                lo = -inf
+            else:
+                lo = 2.0 * x / denom
+            bounds.append((lo, hi))
+        (bat_lo, bat_hi), (lo_j, hi_j) = bounds
+        if lo_j < bat_lo:
+            bat_lo = lo_j
+        if hi_j < bat_hi:
+            bat_hi = hi_j
+        e_lo = bat_lo if bat_lo > m_lo else m_lo
+        e_hi = bat_hi if bat_hi < m_hi else m_hi
+        te_full = t_dem / k
+        standstill = w <= 0.0 or gear <= 0
+        if standstill or t_dem < 0.0:
+            on = (not engine_onoff) or a0 <= 0.0
+            if standstill:
+                te = 0.0
+            else:
+                te = e_lo if e_lo > te_full else te_full
+                if 0.0 < te:
+                    te = 0.0
+            tb = t_dem - k * te
+            return on, 0.0, te, (0.0 if 0.0 < tb else tb)
+        ate = abs(te_full)
+        tol = 1e-9 * (ate if ate > 1.0 else 1.0)
+        off_ok = e_lo - tol <= te_full <= e_hi + tol
+        te_off = e_lo if e_lo > te_full else te_full
+        if e_hi < te_off:
+            te_off = e_hi
+        x = (t_dem - ti_max) / k
+        lo = x if x > e_lo else e_lo
+        hi = te_full if te_full < e_hi else e_hi
+        if lo > hi + tol:  # beyond engine + machine + battery
+            lo = hi
+        elif hi < lo:
+            lo = hi
+        # candidates: Eq. 28 of every (fuel, electric) pair, then the breakpoints (ends, T_e = 0, crossings)
+        n0, d0 = 2.0 * k * fa2 * t_dem + k * fa1, k * k * fa2
+        n1, d1 = 2.0 * k * fb2 * t_dem + k * fb1, k * k * fb2
+        cands = []
+        for num, den in ((n0 - s * ea1, 2.0 * (d0 + s * ea2)), (n0 - s * eb1, 2.0 * (d0 + s * eb2)),
+                         (n1 - s * ea1, 2.0 * (d1 + s * ea2)), (n1 - s * eb1, 2.0 * (d1 + s * eb2))):
+            te = num / den if den > 0.0 else (inf if num >= 0.0 else -inf)
+            if lo > te:
+                te = lo
+            cands.append(hi if hi < te else te)
+        cands.append(hi if hi < lo else lo)  # lo, hi and 0.0, each clipped to [lo, hi] as the others
+        x = lo if lo > hi else hi
+        cands.append(hi if hi < x else x)
+        x = lo if lo > 0.0 else 0.0
+        cands.append(hi if hi < x else x)
+        # piece crossings (_roots_scalar): fuel as T_i (-> T_e), electric as T_e; a missing root counts as lo
+        for a, b, c, fuel in ((fa2 - fb2, fa1 - fb1, fa0 - fb0, True), (ea2 - eb2, ea1 - eb1, ea0 - eb0, False)):
+            disc = b * b - 4.0 * a * c
+            if a != 0.0:
+                if disc < 0.0:
+                    r1 = r2 = math.nan
+                else:
+                    q = -0.5 * (b + (1.0 if b >= 0.0 else -1.0) * sqrt(disc))
+                    r1, r2 = q / a, (c / q if q != 0.0 else 0.0)
+            else:
+                r1 = r2 = -c / b if b != 0.0 else math.nan
+            for r in (r1, r2):
+                bp = lo if r != r else ((t_dem - r) / k if fuel else r)
+                if lo > bp:
+                    bp = lo
+                cands.append(hi if hi < bp else bp)
+        best_h, te_on = inf, lo
+        for te in cands:
+            ti = t_dem - k * te
+            if ti_max < ti:
+                ti = ti_max
+            hf, hg = fa0 + ti * (fa1 + fa2 * ti), fb0 + ti * (fb1 + fb2 * ti)
+            he, hm = ea0 + te * (ea1 + ea2 * te), eb0 + te * (eb1 + eb2 * te)
+            h = (hg if hg > hf else hf) + s * ((hm if hm > he else he) + pa)
+            if h < best_h:
+                best_h, te_on = h, te
+        ti_on = t_dem - k * te_on
+        if ti_max < ti_on:
+            ti_on = ti_max
+        if engine_onoff and off_ok:
+            if best_h < inf:  # H at te_on, computed above by the same operations
+                h_on = best_h
+            else:
+                hf, hg = fa0 + ti_on * (fa1 + fa2 * ti_on), fb0 + ti_on * (fb1 + fb2 * ti_on)
+                he, hm = ea0 + te_on * (ea1 + ea2 * te_on), eb0 + te_on * (eb1 + eb2 * te_on)
+                h_on = (hg if hg > hf else hf) + s * ((hm if hm > he else he) + pa)
+            he, hm = ea0 + te_off * (ea1 + ea2 * te_off), eb0 + te_off * (eb1 + eb2 * te_off)
+            if h_on > s * ((hm if hm > he else he) + pa):
+                return False, 0.0, te_off, 0.0
+        return True, ti_on, te_on, 0.0
+
+    def _decide_reference(self, step: int, dt_s: float, shaft_speed_radps: float, shaft_torque_nm: float, gear: int,
+                          soe: float, vehicle_speed_mps: float = 0.0, vehicle_accel_mps2: float = 0.0) -> Decision:
+        """The straightforward decision (any input types, every mode): validation, ``update_factor``,
+        ``_FastRule.decide``, ``_status``. ``_decide_fast`` is this, flattened."""
+
         w, t, soe_f = shaft_speed_radps, shaft_torque_nm, soe
         if not self._valid(dt_s, w, t, gear, soe_f):
             return self.fallback_split(w, t, gear, soe_f)
@@ -618,6 +971,13 @@ class OnlineEms:
                 p_fit = self._p_fit(w, te)
         status = self._status(w, t, gear, on, ti, te, tb, p_fit, p_lo, p_hi)
         return Decision(bool(on), float(ti), float(te), float(tb), float(s), status)
+
+    def _valid(self, dt_s, w, t, gear, soe) -> bool:
+        if not _finite(dt_s, w, t, soe) or dt_s <= 0.0 or w < 0.0:
+            return False
+        if isinstance(gear, bool) or not isinstance(gear, (int, np.integer)) or not 0 <= gear <= self._n_gears:
+            return False
+        return self._soe_lo - 1e-6 <= soe <= self._soe_hi + 1e-6
 
     def _window(self, soe: float, dt_s: float) -> tuple[float, float]:
         """The plant's battery power window at the measured SoE (voltage and SoE limits), less the margin."""
