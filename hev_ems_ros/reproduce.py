@@ -173,7 +173,9 @@ def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print, cycles: 
         "Every strategy's controls are applied to the ORIGINAL plant (PLANT.md); fuel is reported raw and "
         "charge-corrected with s_ref, the equivalence factor of the PMP on/off solution of the same cycle "
         "(`hev_ems_ros/evaluate.py`). Gap to DP uses the corrected fuel. CPU time is the strategy's own "
-        "(PMP/CVX: the convex solve with PMP's on/off fixed; the PMP that gave it is the PMP_CO row).",
+        "(PMP/CVX: the convex solve with PMP's on/off fixed; the PMP that gave it is the PMP_CO row). The first "
+        "convex solve in a process also pays cvxpy's one-time setup (about 0.7 s); `bench/RESULTS.md` has "
+        "repeated-run timings.",
         "",
     ]
     summary: dict = {"vehicles": {}}

@@ -51,7 +51,7 @@ from ..plant import Controls, _ScalarPack
 from ..vehicle.maps import Curve, interp_scalar
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
-from .pmp import ScalarPmpRule, _SoeModel, decide_steps, prepare_steps, solve_equivalence_factor
+from .pmp import ScalarPmpRule, _SoeModel, decide_steps, prepare_steps, scalar_prelude, solve_equivalence_factor
 
 MODES = ("adaptive", "fixed", "plan")
 OK, SATURATED, FALLBACK = "OK", "SATURATED", "FALLBACK"
@@ -383,22 +383,9 @@ class _FastRule(ScalarPmpRule):
         lo_j, hi_j = self._piece_bounds(eb0, eb1, eb2, p_lo, p_hi)
         bat_lo, bat_hi = min(bat_lo, lo_j), min(bat_hi, hi_j)
         e_lo, e_hi = max(m_lo, bat_lo), min(m_hi, bat_hi)
-        te_full = t_dem / k
-        standstill = w <= 0.0 or gear <= 0
-        if standstill or t_dem < 0.0:
-            on = (not engine_onoff) or a0 <= 0.0
-            te = 0.0 if standstill else min(max(te_full, e_lo), 0.0)
-            return on, 0.0, te, min(t_dem - k * te, 0.0)
-        tol = 1e-9 * max(1.0, abs(te_full))
-        off_ok = e_lo - tol <= te_full <= e_hi + tol
-        te_off = min(max(te_full, e_lo), e_hi)
-        lo = max(e_lo, (t_dem - ti_max) / k)
-        hi = min(e_hi, te_full)
-        if lo > hi + tol:  # beyond engine + machine + battery
-            hi = min(e_hi, te_full)
-            lo = hi
-        else:
-            lo = min(lo, hi)
+        done, off_ok, te_off, lo, hi = scalar_prelude(k, w, gear, t_dem, engine_onoff, a0, e_lo, e_hi, ti_max)
+        if done is not None:
+            return done
         inf = math.inf
         cands = []
         for c1, c2 in ((fa1, fa2), (fb1, fb2)):  # Eq. 28 of every (fuel, electric) pair, clipped
@@ -859,31 +846,9 @@ class OnlineEms:
             bat_hi = hi_j
         e_lo = bat_lo if bat_lo > m_lo else m_lo
         e_hi = bat_hi if bat_hi < m_hi else m_hi
-        te_full = t_dem / k
-        standstill = w <= 0.0 or gear <= 0
-        if standstill or t_dem < 0.0:
-            on = (not engine_onoff) or a0 <= 0.0
-            if standstill:
-                te = 0.0
-            else:
-                te = e_lo if e_lo > te_full else te_full
-                if 0.0 < te:
-                    te = 0.0
-            tb = t_dem - k * te
-            return on, 0.0, te, (0.0 if 0.0 < tb else tb)
-        ate = abs(te_full)
-        tol = 1e-9 * (ate if ate > 1.0 else 1.0)
-        off_ok = e_lo - tol <= te_full <= e_hi + tol
-        te_off = e_lo if e_lo > te_full else te_full
-        if e_hi < te_off:
-            te_off = e_hi
-        x = (t_dem - ti_max) / k
-        lo = x if x > e_lo else e_lo
-        hi = te_full if te_full < e_hi else e_hi
-        if lo > hi + tol:  # beyond engine + machine + battery
-            lo = hi
-        elif hi < lo:
-            lo = hi
+        done, off_ok, te_off, lo, hi = scalar_prelude(k, w, gear, t_dem, engine_onoff, a0, e_lo, e_hi, ti_max)
+        if done is not None:
+            return done
         # candidates: Eq. 28 of every (fuel, electric) pair, then the breakpoints (ends, T_e = 0, crossings)
         n0, d0 = 2.0 * k * fa2 * t_dem + k * fa1, k * k * fa2
         n1, d1 = 2.0 * k * fb2 * t_dem + k * fb1, k * k * fb2

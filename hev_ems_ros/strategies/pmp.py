@@ -487,6 +487,45 @@ def pmp_decide(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear, s: 
 # the same rule, one step in pure Python (the online EMS: numpy on length-1 arrays is too slow)
 
 
+
+def scalar_prelude(k: float, w: float, gear: int, t_dem: float, engine_onoff: bool, a0: float, e_lo: float,
+                   e_hi: float, ti_max: float) -> tuple:
+    """The one-step rule's common part, before the engine-on search (``ScalarPmpRule`` and the online EMS).
+
+    ``e_lo``/``e_hi``: machine torque window (machine and battery limits), ``ti_max``: engine torque limit,
+    ``a0``: engine-on fuel at zero torque. Returns ``(decision, off_ok, te_off, lo, hi)``: ``decision`` is
+    (engine_on, T_i, T_e, T_brake) at standstill or braking (the other four are then 0), else None and
+    ``off_ok``/``te_off`` the engine-off option, [lo, hi] the engine-on T_e interval (a point beyond
+    engine + machine + battery). min/max are spelled out as ``min``/``max`` evaluate them (same values).
+    """
+    te_full = t_dem / k
+    standstill = w <= 0.0 or gear <= 0
+    if standstill or t_dem < 0.0:
+        on = (not engine_onoff) or a0 <= 0.0
+        if standstill:
+            te = 0.0
+        else:  # min(max(te_full, e_lo), 0.0)
+            te = e_lo if e_lo > te_full else te_full
+            if 0.0 < te:
+                te = 0.0
+        tb = t_dem - k * te
+        return (on, 0.0, te, (0.0 if 0.0 < tb else tb)), False, 0.0, 0.0, 0.0
+    ate = abs(te_full)
+    tol = 1e-9 * (ate if ate > 1.0 else 1.0)  # 1e-9 * max(1.0, |te_full|)
+    off_ok = e_lo - tol <= te_full <= e_hi + tol
+    te_off = e_lo if e_lo > te_full else te_full  # min(max(te_full, e_lo), e_hi)
+    if e_hi < te_off:
+        te_off = e_hi
+    x = (t_dem - ti_max) / k
+    lo = x if x > e_lo else e_lo  # max(e_lo, (t_dem - ti_max) / k)
+    hi = te_full if te_full < e_hi else e_hi  # min(e_hi, te_full)
+    if lo > hi + tol:  # beyond engine + machine + battery
+        lo = hi
+    elif hi < lo:  # min(lo, hi)
+        lo = hi
+    return None, off_ok, te_off, lo, hi
+
+
 class ScalarPmpRule:
     """``pmp_decide`` (lossless) for one step at a time, without numpy. Tests pin it to ``pmp_decide``."""
 
@@ -572,22 +611,9 @@ class ScalarPmpRule:
         r = self._root(b0, b1, b2, p_lo - self.p_aux)
         bat_lo = -math.inf if r is None else r
         e_lo, e_hi = max(m_lo, bat_lo), min(m_hi, bat_hi)
-        te_full = t_dem / k
-        standstill = w <= 0.0 or gear <= 0
-        if standstill or t_dem < 0.0:
-            on = (not engine_onoff) or a0 <= 0.0
-            te = 0.0 if standstill else min(max(te_full, e_lo), 0.0)
-            return on, 0.0, te, min(t_dem - k * te, 0.0)
-        tol = 1e-9 * max(1.0, abs(te_full))
-        off_ok = e_lo - tol <= te_full <= e_hi + tol
-        te_off = min(max(te_full, e_lo), e_hi)
-        lo = max(e_lo, (t_dem - ti_max) / k)
-        hi = min(e_hi, te_full)
-        if lo > hi + tol:  # beyond engine + machine + battery
-            hi = min(e_hi, te_full)
-            lo = hi
-        else:
-            lo = min(lo, hi)
+        done, off_ok, te_off, lo, hi = scalar_prelude(k, w, gear, t_dem, engine_onoff, a0, e_lo, e_hi, ti_max)
+        if done is not None:
+            return done
         num = 2.0 * k * a2 * t_dem + k * a1 - s * b1
         den = 2.0 * (k * k * a2 + s * b2)
         te_star = num / den if den > 0.0 else (math.inf if num >= 0.0 else -math.inf)
@@ -657,22 +683,9 @@ class ScalarPmpRule:
             lo_j, hi_j = self._piece_bounds(*c, p_lo, p_hi)
             bat_lo, bat_hi = min(bat_lo, lo_j), min(bat_hi, hi_j)
         e_lo, e_hi = max(m_lo, bat_lo), min(m_hi, bat_hi)
-        te_full = t_dem / k
-        standstill = w <= 0.0 or gear <= 0
-        if standstill or t_dem < 0.0:
-            on = (not engine_onoff) or a0 <= 0.0
-            te = 0.0 if standstill else min(max(te_full, e_lo), 0.0)
-            return on, 0.0, te, min(t_dem - k * te, 0.0)
-        tol = 1e-9 * max(1.0, abs(te_full))
-        off_ok = e_lo - tol <= te_full <= e_hi + tol
-        te_off = min(max(te_full, e_lo), e_hi)
-        lo = max(e_lo, (t_dem - ti_max) / k)
-        hi = min(e_hi, te_full)
-        if lo > hi + tol:  # beyond engine + machine + battery
-            hi = min(e_hi, te_full)
-            lo = hi
-        else:
-            lo = min(lo, hi)
+        done, off_ok, te_off, lo, hi = scalar_prelude(k, w, gear, t_dem, engine_onoff, a0, e_lo, e_hi, ti_max)
+        if done is not None:
+            return done
         pmax = self._pmax
         best_h, te_on = math.inf, lo
         for c0, c1, c2 in fp:  # Eq. 28 of every (fuel, electric) pair, clipped
