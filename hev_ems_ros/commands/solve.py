@@ -52,7 +52,8 @@ def parse_grid(text: str) -> list[int]:
     return grid
 
 
-def print_table(result: dict, out=sys.stdout) -> None:
+def print_table(result: dict, out=None) -> None:
+    out = out or sys.stdout  # looked up at call time (pytest swaps it)
     print(f"cycle {result['cycle']}, vehicle {result['vehicle']}, {result['distance_km']:.3f} km, engine "
           f"{'on/off' if result['engine_onoff'] else 'always on'}, SoE0 {result['soe_initial']:.3f}, "
           f"s_ref {result['s_ref']:.4f}", file=out)
