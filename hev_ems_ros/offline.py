@@ -101,8 +101,13 @@ def reference_factor(pmp: StrategyResult) -> float:
 
 def solve_offline(vehicle: Vehicle, demand, methods: tuple[str, ...] = METHODS, engine_onoff: bool = True,
                   soe0: float = 0.5, dp_options: dict | None = None, model: ConvexModel | None = None,
-                  progress: bool | None = None) -> OfflineRun:
-    """Run ``methods`` (subset of pmp, cvx, dp) and score each on the plant with the shared correction."""
+                  progress: bool | None = None, pmp_battery_losses: bool = False) -> OfflineRun:
+    """Run ``methods`` (subset of pmp, cvx, dp) and score each on the plant with the shared correction.
+
+    ``pmp_battery_losses``: the reported PMP (and the on/off it hands to cvx) minimises the Hamiltonian
+    with the battery losses included (``solve_pmp(battery_losses=True)``); ``s_ref`` stays the lossless
+    on/off factor so that results with and without this option share one correction.
+    """
     from .strategies.pmp import solve_pmp
 
     unknown = [m for m in methods if m not in METHODS]
@@ -117,7 +122,11 @@ def solve_offline(vehicle: Vehicle, demand, methods: tuple[str, ...] = METHODS, 
         sc, res = evaluate(vehicle, demand, strategy.controls, soe0, s_ref, strategy.cpu_s)
         return MethodRun(strategy, sc, res)
 
-    pmp = pmp_ref if engine_onoff else solve_pmp(vehicle, demand, soe0=soe0, engine_onoff=False, model=model)
+    if engine_onoff and not pmp_battery_losses:
+        pmp = pmp_ref
+    else:
+        pmp = solve_pmp(vehicle, demand, soe0=soe0, engine_onoff=engine_onoff, model=model,
+                        battery_losses=pmp_battery_losses)
     if "pmp" in methods:
         out.runs["pmp"] = score(pmp)
     if "cvx" in methods:

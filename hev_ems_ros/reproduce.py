@@ -200,18 +200,24 @@ def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print, cycles: 
         md += _table(runs, PAPER_CYCLES, True)
         md += ["", "### Optimality on every bundled cycle (corrected fuel, gap to DP in %; target within "
                f"{GAP_TARGET_PCT} %)", "",
-               "| cycle | DP always on L/100km | CVX gap | PMP gap | DP on/off L/100km | PMP/CVX gap | PMP gap | on/off saving % |",
-               "|---|---|---|---|---|---|---|---|"]
+               "| cycle | DP always on L/100km | CVX gap | PMP gap | DP on/off L/100km | PMP/CVX gap | PMP gap | "
+               "PMP+losses gap | on/off saving % |",
+               "|---|---|---|---|---|---|---|---|---|"]
         worst = 0.0
         for c in all_cycles:
             a, b = runs[(c, False)], runs[(c, True)]
             gaps = [a.gap_to_dp_pct("cvx"), a.gap_to_dp_pct("pmp"), b.gap_to_dp_pct("cvx"), b.gap_to_dp_pct("pmp")]
             worst = max(worst, *[abs(g) for g in gaps])
-            saving = 100 * (1 - b.runs["dp"].score.fuel_corrected_g / a.runs["dp"].score.fuel_corrected_g)
+            lossy = solve_offline(vehicle, b.demand, ("pmp",), engine_onoff=True, soe0=b.soe0, model=b.model,
+                                  pmp_battery_losses=True).runs["pmp"].score.fuel_corrected_g
+            dp_b = b.runs["dp"].score.fuel_corrected_g
+            saving = 100 * (1 - dp_b / a.runs["dp"].score.fuel_corrected_g)
             md.append(f"| {c} | {a.runs['dp'].score.fuel_corrected_l_per_100km:.3f} | {gaps[0]:+.3f} | {gaps[1]:+.3f} | "
-                      f"{b.runs['dp'].score.fuel_corrected_l_per_100km:.3f} | {gaps[2]:+.3f} | {gaps[3]:+.3f} | {saving:.1f} |")
-        md += ["", f"Largest |gap| to DP: {worst:.3f} % ({'within' if worst <= GAP_TARGET_PCT else 'OUTSIDE'} the "
-               f"{GAP_TARGET_PCT} % target).", ""]
+                      f"{b.runs['dp'].score.fuel_corrected_l_per_100km:.3f} | {gaps[2]:+.3f} | {gaps[3]:+.3f} | "
+                      f"{100 * (lossy - dp_b) / dp_b:+.3f} | {saving:.1f} |")
+        md += ["", f"Largest |gap| to DP of the default methods: {worst:.3f} % "
+               f"({'within' if worst <= GAP_TARGET_PCT else 'OUTSIDE'} the {GAP_TARGET_PCT} % target). "
+               "PMP+losses: `hev-ems solve --battery-losses` (the Hamiltonian with the battery losses, on/off).", ""]
         # the paper's own convex model (one quadratic per speed) on the paper's cycles, against the same DP
         progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: the paper's single-quadratic model")
         md += _paper_model_section(vehicle, runs)

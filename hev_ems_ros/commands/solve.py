@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fit", choices=("two_branch", "quadratic"), default=None,
                    help="convex model of PMP and cvx: two_branch (default, max of two quadratics) or quadratic "
                    "(the paper's Eq. 25-26)")
+    p.add_argument("--battery-losses", action="store_true",
+                   help="PMP minimises the Hamiltonian with the battery losses included (a few Newton steps per "
+                   "step) instead of the paper's lossless closed form; s_ref stays the lossless factor")
     p.add_argument("--json", action="store_true", help="print JSON (the contract of DESIGN.md)")
     p.add_argument("--export", type=Path, default=None, metavar="DIR", help="write one trajectory CSV per method")
     p.set_defaults(func=run)
@@ -94,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
 
         model = fit_convex_model(vehicle, fuel_fit=args.fit, electric_fit=args.fit)
     result = solve_offline(vehicle, demand, methods, engine_onoff=not args.no_engine_onoff, soe0=args.soe0,
-                           dp_options=dp_options, model=model, progress=None if not args.json else False)
+                           dp_options=dp_options, model=model, progress=None if not args.json else False,
+                           pmp_battery_losses=args.battery_losses)
     data = result.to_dict()
     if args.export:
         data["exported"] = [str(p) for p in export(result, args.export)]
