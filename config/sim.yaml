@@ -15,6 +15,8 @@ hev_sim:
     rate_hz: 10.0
     # lockstep: wait this long for the reply to a demand, then fall back [0.0001, 3600.0]
     reply_timeout_s: 1.0
+    # lockstep: the first demand waits up to this long for the EMS's first answer (a new EMS may still be warming up), then reply_timeout_s applies [0.0001, 3600.0]
+    first_reply_timeout_s: 5.0
     # no reply in time: rule (apply the charge-sustaining fallback split, counted, FLAG_FALLBACK) or abort (end the run)
     fallback_policy: rule
     # stop after this many steps (0: the whole cycle) [0, 1000000000]

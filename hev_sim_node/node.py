@@ -63,6 +63,9 @@ SIM_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
     "rate_hz": (10.0, "realtime mode: steps per second of wall time", (0.01, 100000.0)),
     "reply_timeout_s": (1.0, "lockstep: wait this long for the reply to a demand, then fall back",
                         (1e-4, 3600.0)),
+    "first_reply_timeout_s": (5.0, ("lockstep: the first demand waits up to this long for the EMS's first answer "
+                                    "(a new EMS may still be warming up), then reply_timeout_s applies"),
+                              (1e-4, 3600.0)),
     "fallback_policy": ("rule", ("no reply in time: rule (apply the charge-sustaining fallback split, "
                                  "counted, FLAG_FALLBACK) or abort (end the run)"), None),
     "max_steps": (0, "stop after this many steps (0: the whole cycle)", (0, 1_000_000_000)),
@@ -409,7 +412,8 @@ class SimNode(Node):
         ctx = self.context
         for k in range(self.n_steps):
             self.publish_demand(k)
-            deadline = time.monotonic() + timeout
+            first = k == 0 and self.p["wait_for_subscribers"] > 0  # an EMS is known to be there
+            deadline = time.monotonic() + (max(timeout, self.p["first_reply_timeout_s"]) if first else timeout)
             while self._reply is None:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0.0 or not ctx.ok() or self._stop_requested:
