@@ -8,6 +8,7 @@ pytest starts; setdefault keeps what the caller chose.
 from __future__ import annotations
 
 import os
+import random
 from pathlib import Path
 
 import pytest
@@ -29,6 +30,14 @@ def ros_subprocess_env() -> dict[str, str]:
     if str(REPO) not in pythonpath.split(os.pathsep):
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), pythonpath) if p)
     return env
+
+
+@pytest.fixture
+def own_domain(monkeypatch):
+    """A ROS domain of its own (43-101) for a test whose nodes run in several processes, so that other
+    test runs on this machine stay apart; discovery LOCALHOST: never beyond this machine."""
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.SystemRandom().randint(43, 101)))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 
 @pytest.fixture

@@ -131,11 +131,10 @@ def test_recording_reads_back_with_mcap_ros2_and_rclpy(loop_run):
         assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
 
 
-def test_two_process_run_gives_the_same_numbers(loop_run, tmp_path, vehicle, nedc):
+def test_two_process_run_gives_the_same_numbers(loop_run, tmp_path, vehicle, nedc, own_domain):
     from hev_ems_ros.loop import run_closed_loop
 
     steps = 60
-    os.environ.setdefault("ROS_DOMAIN_ID", "42")
     result = run_closed_loop(nedc, vehicle, tmp_path / "p.mcap", {}, processes=True, max_steps=steps,
                              start_timeout_s=20.0)
     s = result.summary

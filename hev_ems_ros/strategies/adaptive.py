@@ -51,7 +51,8 @@ from ..plant import Controls, _ScalarPack
 from ..vehicle.maps import Curve, interp_scalar
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
-from .pmp import ScalarPmpRule, _SoeModel, decide_steps, prepare_steps, scalar_prelude, solve_equivalence_factor
+from .pmp import (ScalarPmpRule, _SoeModel, decide_steps, prepare_steps, scalar_limits, scalar_prelude,
+                  solve_equivalence_factor)
 
 MODES = ("adaptive", "fixed", "plan")
 OK, SATURATED, FALLBACK = "OK", "SATURATED", "FALLBACK"
@@ -369,15 +370,8 @@ class _FastRule(ScalarPmpRule):
         if not can_drive:
             fa0, fb0 = self.fc0_idle
         self._last_w, self._last_ep = w, (ea0, ea1, ea2, eb0, eb1, eb2)
-        w_e = k * w
-        if w_e > self.wm_max:
-            m_lo = m_hi = 0.0
-        else:
-            m_lo, m_hi = min(self._m_lo(w_e), 0.0), max(self._m_hi(w_e), 0.0)
-        if can_drive:
-            ti_max = max(self._t_eng(min(max(w, self.w_idle), self.w_max)) if self._vehicle else self._t_eng(w), 0.0)
-        else:
-            ti_max = 0.0
+        m_lo, m_hi, ti_max = scalar_limits(k, w, can_drive, self.wm_max, self.w_idle, self.w_max, self._m_lo,
+                                           self._m_hi, self._t_eng, self._vehicle)
         a0 = fa0 if fa0 >= fb0 else fb0  # max(c[0] for c in fp): the first of equal values
         bat_lo, bat_hi = self._piece_bounds(ea0, ea1, ea2, p_lo, p_hi)
         lo_j, hi_j = self._piece_bounds(eb0, eb1, eb2, p_lo, p_hi)

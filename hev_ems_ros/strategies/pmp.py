@@ -65,6 +65,7 @@ from __future__ import annotations
 import math
 import time
 from bisect import bisect_right
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -526,6 +527,28 @@ def scalar_prelude(k: float, w: float, gear: int, t_dem: float, engine_onoff: bo
     return None, off_ok, te_off, lo, hi
 
 
+def scalar_limits(k: float, w: float, can_drive: bool, wm_max: float, w_idle: float, w_max: float,
+                  m_lo_nm: Callable[[float], float], m_hi_nm: Callable[[float], float],
+                  t_eng_nm: Callable[[float], float], clip_speed: bool) -> tuple[float, float, float]:
+    """The one-step rule's torque limits at shaft speed ``w`` (``ScalarPmpRule`` and the online EMS).
+
+    ``m_lo_nm``/``m_hi_nm``: machine torque limits at machine speed ``k * w`` (0 beyond ``wm_max``),
+    ``t_eng_nm``: engine torque limit, asked at ``w`` clipped to [``w_idle``, ``w_max``] if ``clip_speed``
+    (vehicle curves) else at ``w`` (model nodes). Returns ``(m_lo, m_hi, ti_max)`` with m_lo <= 0 <= m_hi,
+    ti_max >= 0 (0 if the engine cannot drive). Curves are called in this order: m_lo, m_hi, t_eng.
+    """
+    w_e = k * w
+    if w_e > wm_max:
+        m_lo = m_hi = 0.0
+    else:
+        m_lo, m_hi = min(m_lo_nm(w_e), 0.0), max(m_hi_nm(w_e), 0.0)
+    if can_drive:
+        ti_max = max(t_eng_nm(min(max(w, w_idle), w_max)) if clip_speed else t_eng_nm(w), 0.0)
+    else:
+        ti_max = 0.0
+    return m_lo, m_hi, ti_max
+
+
 class ScalarPmpRule:
     """``pmp_decide`` (lossless) for one step at a time, without numpy. Tests pin it to ``pmp_decide``."""
 
@@ -593,15 +616,9 @@ class ScalarPmpRule:
         a0, a1, a2 = it(c[0], w), it(c[1], w), it(c[2], w)
         b0, b1, b2 = it(c[3], w), it(c[4], w), it(c[5], w)
         can_drive = gear > 0 and 0.0 < w <= self.w_max
-        w_e = k * w
-        if w_e > self.wm_max:
-            m_lo = m_hi = 0.0
-        else:
-            m_lo, m_hi = min(self._m_lo(w_e), 0.0), max(self._m_hi(w_e), 0.0)
-        if can_drive:
-            ti_max = max(self._t_eng(min(max(w, self.w_idle), self.w_max)) if self._vehicle else self._t_eng(w), 0.0)
-        else:
-            ti_max = 0.0
+        m_lo, m_hi, ti_max = scalar_limits(k, w, can_drive, self.wm_max, self.w_idle, self.w_max, self._m_lo,
+                                           self._m_hi, self._t_eng, self._vehicle)
+        if not can_drive:
             a0 = self.a0_idle
         r = self._root(b0, b1, b2, p_hi - self.p_aux)
         if r is None:
@@ -668,15 +685,8 @@ class ScalarPmpRule:
         fp = [(it(pc[0], w) if can_drive else c0i, it(pc[1], w), it(pc[2], w))
               for pc, c0i in zip(self.fpieces, self.fc0_idle)]
         ep = [(it(pc[0], w), it(pc[1], w), it(pc[2], w)) for pc in self.epieces]
-        w_e = k * w
-        if w_e > self.wm_max:
-            m_lo = m_hi = 0.0
-        else:
-            m_lo, m_hi = min(self._m_lo(w_e), 0.0), max(self._m_hi(w_e), 0.0)
-        if can_drive:
-            ti_max = max(self._t_eng(min(max(w, self.w_idle), self.w_max)) if self._vehicle else self._t_eng(w), 0.0)
-        else:
-            ti_max = 0.0
+        m_lo, m_hi, ti_max = scalar_limits(k, w, can_drive, self.wm_max, self.w_idle, self.w_max, self._m_lo,
+                                           self._m_hi, self._t_eng, self._vehicle)
         a0 = max(c[0] for c in fp)
         bat_lo, bat_hi = self._piece_bounds(*ep[0], p_lo, p_hi)
         for c in ep[1:]:

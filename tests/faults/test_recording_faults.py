@@ -11,7 +11,6 @@ import errno
 import importlib.util
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -47,12 +46,6 @@ def long_cycle_csv(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("cycles") / "wltc_x6.csv"
     return _bench().repeated_cycle_csv(load_cycle("wltc_class3b"), 6, path)
 
-
-@pytest.fixture
-def own_domain(monkeypatch):
-    """A ROS domain of its own for runs in other processes; discovery never beyond this machine."""
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.SystemRandom().randint(43, 101)))
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 
 def run_cli(capsys, argv):

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import random
 from pathlib import Path
 
 import numpy as np
@@ -334,13 +333,6 @@ def test_ems_answers_bad_demands_with_a_safe_fallback(rclpy_context, vehicle):
 
 # -- EMS killed and restarted (processes) --------------------------------------------------------
 
-
-@pytest.fixture
-def own_domain(monkeypatch):
-    """A ROS domain of its own for a multi-process test (other test runs on this machine stay apart);
-    discovery LOCALHOST: never beyond this machine."""
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(random.SystemRandom().randint(43, 101)))
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 
 @pytest.mark.fault(case=GRAPH, fault="EMS process SIGKILLed at step 40 of a --processes run (no reply), then "
