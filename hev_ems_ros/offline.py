@@ -101,12 +101,17 @@ def reference_factor(pmp: StrategyResult) -> float:
 
 def solve_offline(vehicle: Vehicle, demand, methods: tuple[str, ...] = METHODS, engine_onoff: bool = True,
                   soe0: float = 0.5, dp_options: dict | None = None, model: ConvexModel | None = None,
-                  progress: bool | None = None, pmp_battery_losses: bool = False) -> OfflineRun:
+                  progress: bool | None = None, pmp_battery_losses: bool = False,
+                  match_plant_soe: bool = False) -> OfflineRun:
     """Run ``methods`` (subset of pmp, cvx, dp) and score each on the plant with the shared correction.
 
     ``pmp_battery_losses``: the reported PMP (and the on/off it hands to cvx) minimises the Hamiltonian
     with the battery losses included (``solve_pmp(battery_losses=True)``); ``s_ref`` stays the lossless
     on/off factor so that results with and without this option share one correction.
+
+    ``match_plant_soe``: PMP and cvx meet SoE_N = soe0 on the PLANT rather than on the convex model
+    (``solve_pmp(plant_soe_target=True)``, ``solve_convex(plant_soe_target=True)``; cvx takes the on/off of
+    that PMP). ``s_ref`` stays the plain lossless PMP on/off factor: the same correction as without it.
     """
     from .strategies.pmp import solve_pmp
 
@@ -122,18 +127,19 @@ def solve_offline(vehicle: Vehicle, demand, methods: tuple[str, ...] = METHODS, 
         sc, res = evaluate(vehicle, demand, strategy.controls, soe0, s_ref, strategy.cpu_s)
         return MethodRun(strategy, sc, res)
 
-    if engine_onoff and not pmp_battery_losses:
+    if engine_onoff and not pmp_battery_losses and not match_plant_soe:
         pmp = pmp_ref
     else:
         pmp = solve_pmp(vehicle, demand, soe0=soe0, engine_onoff=engine_onoff, model=model,
-                        battery_losses=pmp_battery_losses)
+                        battery_losses=pmp_battery_losses, plant_soe_target=match_plant_soe)
     if "pmp" in methods:
         out.runs["pmp"] = score(pmp)
     if "cvx" in methods:
         from .strategies.convex import solve_convex
 
         on = pmp.controls.engine_on if engine_onoff else None
-        out.runs["cvx"] = score(solve_convex(vehicle, demand, soe0=soe0, engine_on=on, model=model))
+        out.runs["cvx"] = score(solve_convex(vehicle, demand, soe0=soe0, engine_on=on, model=model,
+                                             plant_soe_target=match_plant_soe))
     if "dp" in methods:
         from .strategies.dp import solve_dp
 

@@ -316,3 +316,42 @@ def test_plant_window_pass_on_the_charge_side(insight):
     assert np.count_nonzero(plant.flags & BATTERY_LIMIT) == 0 and score.feasible
     assert res.info["slack_machine_w_loose_steps"] == [] and res.info["slack_battery_w_loose_steps"] == []
     assert res.info["soe_final_model"] == pytest.approx(0.5, abs=1e-7)
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_plant_soe_target_meets_the_target_on_the_plant(insight, solutions, case):
+    """Option ``plant_soe_target``: soe_target of the program shifted by the plant's miss (<= 2 re-solves)
+    until the PLANT's final SoE is within 1e-3 of the target; the default path is unchanged."""
+    vehicle, demand, model = insight
+    on = None if case == "always" else simple_onoff(demand)
+    plain = solutions[case]
+    plain_plant = evaluate(vehicle, demand, plain.controls, 0.5)[0].soe_final
+    res = solve_convex(vehicle, demand, 0.5, on, model, plant_soe_target=True)
+    score = evaluate(vehicle, demand, res.controls, 0.5)[0]
+    assert abs(plain_plant - 0.5) > 2e-3  # the plain solution misses on the plant
+    assert abs(score.soe_final - 0.5) <= 1e-3 and score.feasible
+    assert res.info["soe_final_plant"] == pytest.approx(score.soe_final, abs=1e-12)
+    assert res.info["plant_soe_matched"] is True and 1 <= res.info["plant_soe_iterations"] <= 2
+    assert res.info["soe_target"] == 0.5
+    assert res.info["soe_final_model"] == pytest.approx(res.info["soe_target_model"], abs=1e-6)
+    assert "plant_soe_target" not in plain.info
+    again = solve_convex(vehicle, demand, 0.5, on, model, plant_soe_target=False)
+    np.testing.assert_allclose(again.controls.motor_torque_nm, plain.controls.motor_torque_nm, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(again.controls.engine_torque_nm, plain.controls.engine_torque_nm, rtol=0, atol=1e-9)
+
+
+@pytest.mark.skipif(not HAVE_PMP, reason="PMP not present")
+def test_offline_match_plant_soe_keeps_s_ref(insight):
+    """solve_offline(match_plant_soe=True): PMP and PMP/CVX end within 1e-3 of SoE_0 on the plant; s_ref
+    (the plain PMP on/off factor) is the same as without the option."""
+    from hev_ems_ros.offline import solve_offline
+
+    vehicle, demand, model = insight
+    plain = solve_offline(vehicle, demand, ("pmp",), model=model)
+    run = solve_offline(vehicle, demand, ("pmp", "cvx"), model=model, match_plant_soe=True)
+    assert run.s_ref == plain.s_ref
+    assert "plant_soe_target" not in plain.runs["pmp"].strategy.info
+    for name in ("pmp", "cvx"):
+        assert abs(run.runs[name].score.soe_final - 0.5) <= 1e-3
+        assert run.runs[name].strategy.info["plant_soe_target"] is True
+    np.testing.assert_array_equal(run.runs["cvx"].plant.engine_on, run.runs["pmp"].plant.engine_on)

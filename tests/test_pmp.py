@@ -324,3 +324,34 @@ def test_solve_result_shape_and_info():
     assert lossy.info["variant"] == "battery_losses"
     assert abs(lossy.info["soe_final_model"] - 0.5) < 1e-4
     assert evaluate(v, d, lossy.controls, 0.5)[0].feasible
+
+
+@pytest.mark.skipif(not INSIGHT.is_file(), reason=f"{INSIGHT} absent")
+@pytest.mark.parametrize("onoff", [False, True])
+def test_plant_soe_target_meets_the_target_on_the_plant(onoff):
+    """Option ``plant_soe_target``: the model target is shifted until the PLANT's final SoE is within 1e-3
+    of the target (the plain solve misses it by more); the model SoE then ends at the shifted target."""
+    v, m, d, res = _setup(str(INSIGHT))
+    plain_plant = evaluate(v, d, res[onoff].controls, 0.5)[0].soe_final
+    r = pmp.solve_pmp(v, d, engine_onoff=onoff, model=m, plant_soe_target=True)
+    score = evaluate(v, d, r.controls, 0.5)[0]
+    assert abs(plain_plant - 0.5) > 2e-3  # the plain solve misses on the plant (else the test proves nothing)
+    assert abs(score.soe_final - 0.5) <= 1e-3 and score.feasible
+    assert r.info["soe_final_plant"] == pytest.approx(score.soe_final, abs=1e-12)
+    assert r.info["plant_soe_matched"] is True and 1 <= r.info["plant_soe_iterations"] <= 4
+    assert r.info["soe_target"] == 0.5
+    assert r.info["soe_final_model"] == pytest.approx(r.info["soe_target_model"], abs=1e-4)
+    assert abs(r.info["soe_target_model"] - 0.5) > 2e-3
+    assert r.cpu_s >= res[onoff].cpu_s * 0.5
+
+
+@pytest.mark.skipif(not INSIGHT.is_file(), reason=f"{INSIGHT} absent")
+def test_plant_soe_target_other_target_and_default_unchanged():
+    v, m, d, res = _setup(str(INSIGHT))
+    r = pmp.solve_pmp(v, d, engine_onoff=True, model=m, soe_target=0.55, plant_soe_target=True)
+    assert abs(evaluate(v, d, r.controls, 0.5)[0].soe_final - 0.55) <= 1e-3
+    again = pmp.solve_pmp(v, d, engine_onoff=True, model=m, plant_soe_target=False)
+    for name in ("engine_on", "engine_torque_nm", "motor_torque_nm", "brake_torque_nm"):
+        np.testing.assert_array_equal(getattr(again.controls, name), getattr(res[True].controls, name))
+    assert "plant_soe_target" not in again.info and "soe_final_plant" not in again.info
+    assert again.info["soe_target"] == 0.5 and again.info["equivalence_factor"] == res[True].info["equivalence_factor"]

@@ -497,7 +497,8 @@ def _plant_soe(vehicle: Vehicle, demand, run: _Pass, soe0: float) -> np.ndarray:
 
 def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, model: ConvexModel | None = None,
                  soe_target: float | None = None, brake_reward: float = BRAKE_REWARD,
-                 solver_options: dict | None = None, respect_plant_battery: bool = True) -> StrategyResult:
+                 solver_options: dict | None = None, respect_plant_battery: bool = True,
+                 plant_soe_target: bool = False, plant_soe_max_solves: int = 2) -> StrategyResult:
     """Solve Eq. 29 for the given on/off (None: engine always on, the paper's case 1). Method "cvx".
 
     ``engine_on``: one bool per step (e.g. PMP's ``controls.engine_on``). ``soe_target`` defaults to
@@ -521,12 +522,30 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
     timings summed over the passes (``setup_s`` numpy + cvxpy expression building, ``compile_s`` cvxpy
     canonicalisation, ``solve_s`` Clarabel, ``wall_s``), fitted fuel of the solution (``objective_fuel_g``),
     model SoE, slack summaries, ``s_out_*``; per-step arrays under ``info["per_step"]``.
+
+    ``plant_soe_target`` (option, default off): meet the target on the ORIGINAL plant: the solution's
+    controls are simulated on the plant and ``soe_target`` of the program is shifted by the plant's miss
+    (secant, at most ``plant_soe_max_solves`` re-solves) until the plant's final SoE is within 1e-3
+    (``plant_target.match_plant_final_soe``; ``info["soe_final_plant"]``, ``info["plant_soe_iterations"]``,
+    ``info["soe_target_model"]``). ``cpu_s`` includes the re-solves and simulations.
     """
     fit_s = 0.0
     if model is None:
         t0 = time.perf_counter()
         model = fit_convex_model(vehicle)
         fit_s = time.perf_counter() - t0
+    if plant_soe_target:
+        from .plant_target import match_plant_final_soe
+
+        target = float(soe0 if soe_target is None else soe_target)
+
+        def solve(model_target: float) -> StrategyResult:
+            return solve_convex(vehicle, demand, soe0, engine_on, model, model_target, brake_reward, solver_options,
+                                respect_plant_battery)
+
+        res = match_plant_final_soe(solve, solve(target), vehicle, demand, float(soe0), target, plant_soe_max_solves)
+        res.info["fit_s"] = fit_s
+        return res
     t_start = time.perf_counter()
     target = soe0 if soe_target is None else soe_target
     on, soe0, target = _validate(vehicle, demand, soe0, engine_on, target)

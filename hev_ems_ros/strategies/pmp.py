@@ -972,7 +972,8 @@ def _soe_trajectory(st: PmpSteps, sm: _SoeModel, te: np.ndarray, soe0: float) ->
 
 def solve_pmp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = True, model: ConvexModel | None = None,
               soe_target: float | None = None, battery_losses: bool = False,
-              respect_plant_battery: bool = True) -> StrategyResult:
+              respect_plant_battery: bool = True, plant_soe_target: bool = False,
+              plant_soe_max_solves: int = 4) -> StrategyResult:
     """Offline analytical PMP over the whole demand (method "pmp").
 
     The final SoE on the convex model meets ``soe_target`` (default: ``soe0``). ``cpu_s`` excludes the
@@ -983,12 +984,30 @@ def solve_pmp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = 
     frozen limit is then saturated by the plant (unmet demand). When the solution does that anywhere
     along its convex-model SoE trajectory, it is solved once more with the window tightened there
     (``_plant_battery_window``); ``info["battery_window"]`` says which window was used.
+
+    ``plant_soe_target`` (option, default off): meet the target on the ORIGINAL plant instead: after the
+    usual solve the controls are simulated on the plant and the model target is shifted by the plant's
+    miss (secant, at most ``plant_soe_max_solves`` more PMP solves + plant simulations) until the plant's
+    final SoE is within 1e-3 (``plant_target.match_plant_final_soe``; ``info["soe_final_plant"]``,
+    ``info["plant_soe_iterations"]``, ``info["soe_target_model"]``). ``cpu_s`` includes all of it.
     """
     fit_s = 0.0
     if model is None:
         t0 = time.perf_counter()
         model = fit_convex_model(vehicle)
         fit_s = time.perf_counter() - t0
+    if plant_soe_target:
+        from .plant_target import match_plant_final_soe
+
+        target = float(soe0 if soe_target is None else soe_target)
+
+        def solve(model_target: float) -> StrategyResult:
+            return solve_pmp(vehicle, demand, soe0, engine_onoff, model, model_target, battery_losses,
+                             respect_plant_battery)
+
+        res = match_plant_final_soe(solve, solve(target), vehicle, demand, float(soe0), target, plant_soe_max_solves)
+        res.info["fit_s"] = fit_s
+        return res
     t0 = time.perf_counter()
     target = float(soe0 if soe_target is None else soe_target)
     lo, hi = vehicle.battery.soe_limits
