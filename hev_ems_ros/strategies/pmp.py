@@ -939,6 +939,7 @@ def solve_equivalence_factor(st: PmpSteps, sm: _SoeModel, target: float, time_s,
 
 
 PLANT_WINDOW_MARGIN = 0.01  # relative margin kept from the plant's battery power limits (second pass)
+PLANT_NEAR_LIMIT = 0.05  # within this fraction of a plant limit, the check also runs on the plant's own SoE
 
 
 def _plant_battery_window(vehicle: Vehicle, model: ConvexModel, st: PmpSteps, te: np.ndarray, soe_start: np.ndarray):
@@ -962,6 +963,25 @@ def _plant_battery_window(vehicle: Vehicle, model: ConvexModel, st: PmpSteps, te
     hi = np.maximum(hi, st.p_aux_w)  # never below what the accessories need at T_e = 0
     lo = np.minimum(lo, 0.0)
     return violated, (lo, hi)
+
+
+def _plant_window_check(vehicle: Vehicle, model: ConvexModel, st: PmpSteps, demand, controls: tuple, soe_model: np.ndarray,
+                        soe0: float):
+    """``_plant_battery_window`` along the model SoE and, where the battery comes near a plant limit, along
+    the PLANT's own SoE under the same controls too (the plant's SoE drifts from the model's by up to
+    ~0.02 on long motorway runs, enough to move the limit): the union of the violations, the narrower
+    window. The plant run (~5 ms per 1000 steps) is skipped when no step is near a limit."""
+    violated, (lo, hi) = _plant_battery_window(vehicle, model, st, controls[2], soe_model)
+    p_true = vehicle.machine.electric_power_w(st.k_em * st.w, controls[2]) + st.p_aux_w
+    p_lo_pl, p_hi_pl = vehicle.battery.power_limits_w(soe_model)
+    near = (st.w > 0.0) & ((p_true > (1.0 - PLANT_NEAR_LIMIT) * p_hi_pl) | (p_true < (1.0 - PLANT_NEAR_LIMIT) * p_lo_pl))
+    if not near.any():
+        return violated, (lo, hi)
+    from ..plant import Plant
+
+    soe_plant = Plant(vehicle).simulate(demand, Controls.from_arrays(*controls), soe0).soe_start
+    v2, (lo2, hi2) = _plant_battery_window(vehicle, model, st, controls[2], soe_plant)
+    return violated | v2, (np.maximum(lo, lo2), np.minimum(hi, hi2))
 
 
 def _soe_trajectory(st: PmpSteps, sm: _SoeModel, te: np.ndarray, soe0: float) -> np.ndarray:
@@ -1023,7 +1043,7 @@ def solve_pmp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = 
     iterations = ef.iterations
     violated = np.zeros(te.shape, bool)
     if respect_plant_battery:
-        violated, bw = _plant_battery_window(vehicle, model, st, te, soe[:-1])
+        violated, bw = _plant_window_check(vehicle, model, st, demand, (on, ti, te, tb), soe[:-1], soe0)
         if violated.any():
             window = "frozen + plant (2 passes)"
             st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle, bw)
@@ -1031,7 +1051,7 @@ def solve_pmp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = 
             ef, (on, ti, te, tb) = solve_equivalence_factor(st, sm, target, demand.time_s, demand.dt_s, s_hint=ef.s)
             soe = _soe_trajectory(st, sm, te, soe0)
             iterations += ef.iterations
-            violated = _plant_battery_window(vehicle, model, st, te, soe[:-1])[0]
+            violated = _plant_window_check(vehicle, model, st, demand, (on, ti, te, tb), soe[:-1], soe0)[0]
     cpu = time.perf_counter() - t0
     soe_n = float(soe[-1])
     if abs(soe_n - target) > 1e-4:
