@@ -218,6 +218,10 @@ def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print, cycles: 
         md += ["", f"Largest |gap| to DP of the default methods: {worst:.3f} % "
                f"({'within' if worst <= GAP_TARGET_PCT else 'OUTSIDE'} the {GAP_TARGET_PCT} % target). "
                "PMP+losses: `hev-ems solve --battery-losses` (the Hamiltonian with the battery losses, on/off).", ""]
+        unmet = [f"{c}/{'on-off' if o else 'always-on'}/{m} ({r.score.unmet_steps} steps)"
+                 for (c, o), run in runs.items() for m, r in run.runs.items() if not r.score.feasible]
+        md += [f"Every method met the demand on the plant at every step of all {2 * len(all_cycles)} runs."
+               if not unmet else f"Runs with unmet demand on the plant: {', '.join(unmet)}.", ""]
         # the paper's own convex model (one quadratic per speed) on the paper's cycles, against the same DP
         progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: the paper's single-quadratic model")
         md += _paper_model_section(vehicle, runs)
