@@ -83,6 +83,9 @@ SIM_PARAMETERS: dict[str, tuple[Any, str, tuple | None]] = {
 }
 
 
+FIRST_DEMAND_RESEND_S = 0.5  # lockstep: resend the first demand this often until the EMS answers it
+
+
 @dataclass
 class SimSummary:
     """End-of-run figures of the sim (also the ``hev_ems.summary`` metadata of a recording)."""
@@ -414,10 +417,17 @@ class SimNode(Node):
             self.publish_demand(k)
             first = k == 0 and self.p["wait_for_subscribers"] > 0  # an EMS is known to be there
             deadline = time.monotonic() + (max(timeout, self.p["first_reply_timeout_s"]) if first else timeout)
+            resend_at = time.monotonic() + FIRST_DEMAND_RESEND_S
             while self._reply is None:
-                remaining = deadline - time.monotonic()
+                now = time.monotonic()
+                remaining = deadline - now
                 if remaining <= 0.0 or not ctx.ok() or self._stop_requested:
                     break
+                if first and now >= resend_at:  # the very first message can be lost to the discovery race
+                    self.get_logger().info(f"no reply to the first demand after {FIRST_DEMAND_RESEND_S} s; sending "
+                                           "it again")
+                    self.publish_demand(k)
+                    resend_at = now + FIRST_DEMAND_RESEND_S
                 spin(timeout_sec=min(remaining, 0.1))
             if not ctx.ok() or self._stop_requested:
                 self.interrupted = True
