@@ -60,6 +60,7 @@ Overall: the max of the per-speed maxima; the RMS over all samples of all report
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -527,6 +528,15 @@ def piece_crossings_nm(pieces: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray) -
     return out
 
 
-__all__ = ["COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "FITS", "ConvexModel", "FitReport",
+def model_or_fit(vehicle: Vehicle, model: ConvexModel | None) -> tuple[ConvexModel, float]:
+    """``model``, or the default fit of ``vehicle`` when it is None; with the seconds the fit took (0 if none)."""
+    if model is not None:
+        return model, 0.0
+    t0 = time.perf_counter()
+    model = fit_convex_model(vehicle)
+    return model, time.perf_counter() - t0
+
+
+__all__ = ["COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "FITS", "ConvexModel", "FitReport", "model_or_fit",
            "fit_convex_model", "fit_max_of_two_quadratics", "fit_quadratic_nonneg", "fit_quadratic_origin_nonneg",
            "fit_report", "max_of_pieces", "paper_quadratic_model", "piece_crossings_nm", "speed_grid", "RPM"]

@@ -205,7 +205,6 @@ def write_plot(path: Path, vehicle: Vehicle, model: ConvexModel, report: FitRepo
     show_ref = not model.single_quadratic
     fig, ax = plt.subplots(3, 2, figsize=(13, 12.5))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    cross = fuel_crossings(model)
 
     w_f = np.linspace(eng.idle_speed_radps, eng.max_speed_radps, 4)
     for c, w in zip(colors, w_f):

@@ -72,7 +72,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..convex_model import ConvexModel, fit_convex_model, max_of_pieces
+from ..convex_model import ConvexModel, max_of_pieces, model_or_fit
 from ..errors import InfeasibleError, SolverError, UserError
 from ..plant import Controls, Plant
 from ..vehicle.model import Vehicle
@@ -529,11 +529,7 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
     (``plant_target.match_plant_final_soe``; ``info["soe_final_plant"]``, ``info["plant_soe_iterations"]``,
     ``info["soe_target_model"]``). ``cpu_s`` includes the re-solves and simulations.
     """
-    fit_s = 0.0
-    if model is None:
-        t0 = time.perf_counter()
-        model = fit_convex_model(vehicle)
-        fit_s = time.perf_counter() - t0
+    model, fit_s = model_or_fit(vehicle, model)
     if plant_soe_target:
         from .plant_target import match_plant_final_soe
 
@@ -575,7 +571,6 @@ def solve_convex(vehicle: Vehicle, demand, soe0: float = 0.5, engine_on=None, mo
     v, data = run.handles, run.data
     ti, te, pe, i, soe, controls = run.ti, run.te, run.pe, run.i, run.soe, run.controls
     problem = run.problem
-    stats = problem.solver_stats
     slack = relaxation_slacks(data, model, te, pe, i)
     s_out = equivalence_factor_from_dual(v["cons"]["dynamics"].dual_value, model)
     dt = data.dt_s

@@ -70,7 +70,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..convex_model import ConvexModel, fit_convex_model, max_of_pieces
+from ..convex_model import ConvexModel, max_of_pieces, model_or_fit
 from ..errors import InfeasibleError, SolverError, UserError
 from ..plant import Controls
 from ..vehicle.model import Vehicle
@@ -1011,11 +1011,7 @@ def solve_pmp(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = 
     final SoE is within 1e-3 (``plant_target.match_plant_final_soe``; ``info["soe_final_plant"]``,
     ``info["plant_soe_iterations"]``, ``info["soe_target_model"]``). ``cpu_s`` includes all of it.
     """
-    fit_s = 0.0
-    if model is None:
-        t0 = time.perf_counter()
-        model = fit_convex_model(vehicle)
-        fit_s = time.perf_counter() - t0
+    model, fit_s = model_or_fit(vehicle, model)
     if plant_soe_target:
         from .plant_target import match_plant_final_soe
 
