@@ -445,6 +445,17 @@ def _curve_table(curve) -> tuple | None:
     return xs, xs[0], xs[-1], ys[0], ys[-1], _cells(xs, ys)
 
 
+def _table_at(tab: tuple, x: float) -> float:
+    """``interp_scalar`` on a ``_curve_table``: the same operations, in the same order (bit-identical)."""
+    cx, c0, cn, cy0, cyn, cc = tab
+    if x <= c0:
+        return cy0
+    if x >= cn:
+        return cyn
+    c = cc[bisect_right(cx, x) - 1]
+    return c[2] + c[3] * ((x - c[0]) / c[1])
+
+
 class OnlineEms:
     """The online EMS (ROS-free). See the module docstring and docs/ONLINE_EMS.md."""
 
@@ -653,24 +664,9 @@ class OnlineEms:
             if rg <= 0.0 or not v > 0.0:
                 tgt = self.soe_target
             else:
-                gx, g0, gn, gy0, gyn, gc = regen_t
-                if v <= g0:
-                    rv = gy0
-                elif v >= gn:
-                    rv = gyn
-                else:
-                    c = gc[bisect_right(gx, v) - 1]
-                    rv = c[2] + c[3] * ((v - c[0]) / c[1])
-                tgt = self.soe_target - rg * rv
+                tgt = self.soe_target - rg * _table_at(regen_t, v)
             e = tgt - soe
-            gx, g0, gn, gy0, gyn, gc = self._kp_tab
-            if v <= g0:
-                kp = gy0
-            elif v >= gn:
-                kp = gyn
-            else:
-                c = gc[bisect_right(gx, v) - 1]
-                kp = c[2] + c[3] * ((v - c[0]) / c[1])
+            kp = _table_at(self._kp_tab, v)
             s_min, s_max = self.s_min, self.s_max
             s_raw = self.s0 + kp * e + self.integral
             s = s_min if s_min > s_raw else s_raw
@@ -737,35 +733,14 @@ class OnlineEms:
         if w_e > wm_max:
             m_lo_raw = m_hi_raw = m_lo = m_hi = 0.0
         else:
-            cx, c0, cn, cy0, cyn, cc = m_lo_t
-            if w_e <= c0:
-                m_lo_raw = cy0
-            elif w_e >= cn:
-                m_lo_raw = cyn
-            else:
-                c = cc[bisect_right(cx, w_e) - 1]
-                m_lo_raw = c[2] + c[3] * ((w_e - c[0]) / c[1])
-            cx, c0, cn, cy0, cyn, cc = m_hi_t
-            if w_e <= c0:
-                m_hi_raw = cy0
-            elif w_e >= cn:
-                m_hi_raw = cyn
-            else:
-                c = cc[bisect_right(cx, w_e) - 1]
-                m_hi_raw = c[2] + c[3] * ((w_e - c[0]) / c[1])
+            m_lo_raw = _table_at(m_lo_t, w_e)
+            m_hi_raw = _table_at(m_hi_t, w_e)
             m_lo = 0.0 if 0.0 < m_lo_raw else m_lo_raw
             m_hi = 0.0 if 0.0 > m_hi_raw else m_hi_raw
         if can_drive:
             x = w_idle if w_idle > w else w
             wq = w_max if w_max < x else x
-            cx, c0, cn, cy0, cyn, cc = t_eng_t
-            if wq <= c0:
-                t_eng_raw = cy0
-            elif wq >= cn:
-                t_eng_raw = cyn
-            else:
-                c = cc[bisect_right(cx, wq) - 1]
-                t_eng_raw = c[2] + c[3] * ((wq - c[0]) / c[1])
+            t_eng_raw = _table_at(t_eng_t, wq)
             ti_max = 0.0 if 0.0 > t_eng_raw else t_eng_raw
         else:
             wq = t_eng_raw = math.nan

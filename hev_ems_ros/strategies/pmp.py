@@ -203,16 +203,18 @@ def _multi_data(fp, ep, t_dem, lo, hi, ti_max, k: float, pa: float) -> _Multi:
                   beta=b0 + pa, delta=b1, zeta=b2)
 
 
-def _best_on_multi(mu: _Multi, s):
-    """argmin of H_on over [lo, hi] for piecewise models (exact: H_on is convex and one quadratic per
-    interval): Eq. 28 of each interval's pair clipped to the interval, the smallest H wins (the first
-    on ties). ``s`` scalar or per step."""
+def _eq28_per_interval(mu: _Multi, s):
+    """Eq. 28's minimiser of the lossless H in every interval (one piece pair), clipped to the interval;
+    also the linear and quadratic H coefficients g, e it came from."""
     g = mu.gamma + s * mu.delta
     e = mu.eps + s * mu.zeta
     with np.errstate(divide="ignore", invalid="ignore"):
         te = np.where(e > 0.0, -g / np.where(e > 0.0, 2.0 * e, 1.0), np.where(g <= 0.0, np.inf, -np.inf))
-    te = np.minimum(np.maximum(te, mu.x_lo), mu.x_hi)
-    h = mu.alpha + s * mu.beta + te * (g + e * te)
+    return np.minimum(np.maximum(te, mu.x_lo), mu.x_hi), g, e
+
+
+def _lowest_h(te: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """Per step, the interval's torque with the smallest H (the first of equal values)."""
     best_t, best_h = te[0], h[0]
     for m in range(1, te.shape[0]):
         better = h[m] < best_h
@@ -221,15 +223,20 @@ def _best_on_multi(mu: _Multi, s):
     return best_t
 
 
+def _best_on_multi(mu: _Multi, s):
+    """argmin of H_on over [lo, hi] for piecewise models (exact: H_on is convex and one quadratic per
+    interval): Eq. 28 of each interval's pair clipped to the interval, the smallest H wins (the first
+    on ties). ``s`` scalar or per step."""
+    te, g, e = _eq28_per_interval(mu, s)
+    h = mu.alpha + s * mu.beta + te * (g + e * te)
+    return _lowest_h(te, h)
+
+
 def _best_on_multi_losses(mu: _Multi, s: float, ocv: float, r: float):
     """Battery-loss variant for piecewise models: H = P_fuel + s OCV i(P_batt) is convex and smooth
     inside each interval (one piece pair): projected Newton there from the interval's lossless Eq. 28
     point, then the interval with the smallest H (exact to Newton's convergence)."""
-    g = mu.gamma + s * mu.delta
-    e = mu.eps + s * mu.zeta
-    with np.errstate(divide="ignore", invalid="ignore"):
-        te = np.where(e > 0.0, -g / np.where(e > 0.0, 2.0 * e, 1.0), np.where(g <= 0.0, np.inf, -np.inf))
-    te = np.minimum(np.maximum(te, mu.x_lo), mu.x_hi)
+    te = _eq28_per_interval(mu, s)[0]
     for _ in range(NEWTON_STEPS):
         p = mu.beta + te * (mu.delta + mu.zeta * te)
         root = np.sqrt(np.maximum(ocv * ocv - 4.0 * r * p, 1e-12))
@@ -241,12 +248,7 @@ def _best_on_multi_losses(mu: _Multi, s: float, ocv: float, r: float):
         te = np.minimum(np.maximum(te - step, mu.x_lo), mu.x_hi)
     p = mu.beta + te * (mu.delta + mu.zeta * te)
     h = mu.alpha + te * (mu.gamma + mu.eps * te) + s * ocv * _current(p, ocv, r)
-    best_t, best_h = te[0], h[0]
-    for m in range(1, te.shape[0]):
-        better = h[m] < best_h
-        best_t = np.where(better, te[m], best_t)
-        best_h = np.where(better, h[m], best_h)
-    return best_t
+    return _lowest_h(te, h)
 
 
 def battery_power_limits_w(model: ConvexModel) -> tuple[float, float]:
