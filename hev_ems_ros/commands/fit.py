@@ -191,6 +191,17 @@ def format_summary(model: ConvexModel, report: FitReport, paper: FitReport | Non
     return "\n".join(lines)
 
 
+def _plot_fit(ax_top, ax_err, t, true, fit, paper, color) -> None:
+    """One speed's curves: map (solid), model used (dashed), paper quadratic (dotted, when given), in kW,
+    and their errors against the map below."""
+    ax_top.plot(t, true / 1e3, color=color)
+    ax_top.plot(t, fit / 1e3, color=color, ls="--")
+    ax_err.plot(t, (fit - true) / 1e3, color=color, ls="--")
+    if paper is not None:
+        ax_top.plot(t, paper / 1e3, color=color, ls=":", lw=1.2, alpha=0.8)
+        ax_err.plot(t, (paper - true) / 1e3, color=color, ls=":", lw=1.2, alpha=0.8)
+
+
 def write_plot(path: Path, vehicle: Vehicle, model: ConvexModel, report: FitReport,
                paper: FitReport | None = None) -> None:
     """Model used (dashed, crossing points marked) vs the map (solid) and the paper's quadratic (dotted)."""
@@ -210,13 +221,8 @@ def write_plot(path: Path, vehicle: Vehicle, model: ConvexModel, report: FitRepo
     for c, w in zip(colors, w_f):
         t = np.linspace(0.0, float(eng.max_torque_nm(w)), 160)
         true = eng.fuel_lhv_j_per_g * eng.fuel_rate_gps(w, t)
-        fit = model.fuel_power_w(w, t)
-        ax[0, 0].plot(t, true / 1e3, color=c)
-        ax[0, 0].plot(t, fit / 1e3, color=c, ls="--")
-        ax[1, 0].plot(t, (fit - true) / 1e3, color=c, ls="--")
-        if show_ref:
-            ax[0, 0].plot(t, ref.fuel_power_w(w, t) / 1e3, color=c, ls=":", lw=1.2, alpha=0.8)
-            ax[1, 0].plot(t, (ref.fuel_power_w(w, t) - true) / 1e3, color=c, ls=":", lw=1.2, alpha=0.8)
+        _plot_fit(ax[0, 0], ax[1, 0], t, true, model.fuel_power_w(w, t),
+                  ref.fuel_power_w(w, t) if show_ref else None, c)
         if model.fuel_pieces.shape[0] == 2:
             tc = piece_crossings_nm(model.fuel_pieces_at(w)[:, None, :], np.zeros(1),
                                     np.array([float(eng.max_torque_nm(w))]))[0]
@@ -245,13 +251,8 @@ def write_plot(path: Path, vehicle: Vehicle, model: ConvexModel, report: FitRepo
         wm = k * w
         t = np.linspace(float(mach.min_torque_nm(wm)), float(mach.max_torque_nm(wm)), 241)
         true = mach.electric_power_w(wm, t)
-        fit = model.electric_power_w(w, t)
-        ax[0, 1].plot(t, true / 1e3, color=c)
-        ax[0, 1].plot(t, fit / 1e3, color=c, ls="--")
-        ax[1, 1].plot(t, (fit - true) / 1e3, color=c, ls="--")
-        if show_ref:
-            ax[0, 1].plot(t, ref.electric_power_w(w, t) / 1e3, color=c, ls=":", lw=1.2, alpha=0.8)
-            ax[1, 1].plot(t, (ref.electric_power_w(w, t) - true) / 1e3, color=c, ls=":", lw=1.2, alpha=0.8)
+        _plot_fit(ax[0, 1], ax[1, 1], t, true, model.electric_power_w(w, t),
+                  ref.electric_power_w(w, t) if show_ref else None, c)
     for a in (ax[0, 1], ax[1, 1]):
         a.axhline(0.0, color="0.6", lw=0.8)
         a.axvline(0.0, color="0.6", lw=0.8)
