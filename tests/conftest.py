@@ -32,6 +32,22 @@ def ros_subprocess_env() -> dict[str, str]:
     return env
 
 
+@pytest.fixture(scope="session")
+def vehicle():
+    """The built-in default vehicle (frozen records: safe to share)."""
+    from hev_ems_ros.vehicle import load_vehicle
+
+    return load_vehicle()
+
+
+@pytest.fixture(scope="session")
+def nedc():
+    """The bundled NEDC cycle."""
+    from hev_ems_ros.cycles import load_cycle
+
+    return load_cycle("nedc")
+
+
 @pytest.fixture
 def own_domain(monkeypatch):
     """A ROS domain of its own (43-101) for a test whose nodes run in several processes, so that other

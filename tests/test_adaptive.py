@@ -19,10 +19,6 @@ from hev_ems_ros.strategies.pmp import ScalarPmpRule, solve_pmp
 from hev_ems_ros.vehicle import load_vehicle
 
 
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle()
-
 
 @pytest.fixture(scope="module")
 def model(vehicle):

@@ -15,12 +15,7 @@ from hev_ems_ros.cycles import Cycle, compute_demand, load_cycle
 from hev_ems_ros.errors import InfeasibleError
 from hev_ems_ros.plant import UNMET_DEMAND, Plant
 from hev_ems_ros.strategies import dp
-from hev_ems_ros.vehicle import load_vehicle
 
-
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle()
 
 
 def small_battery(vehicle, scale: float):

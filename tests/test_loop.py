@@ -20,9 +20,8 @@ pytest.importorskip("hev_ems_msgs")
 
 from hev_ems_ros import ros_env
 from hev_ems_ros.bag import BagReader
-from hev_ems_ros.cycles import compute_demand, load_cycle
+from hev_ems_ros.cycles import compute_demand
 from hev_ems_ros.plant import FALLBACK, Plant
-from hev_ems_ros.vehicle import load_vehicle
 
 STEPS = 150
 REPO = Path(__file__).resolve().parents[1]
@@ -38,14 +37,6 @@ def ros_subprocess_env() -> dict[str, str]:
     return env
 
 
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle("default")
-
-
-@pytest.fixture(scope="module")
-def nedc():
-    return load_cycle("nedc")
 
 
 def _offline_loop(vehicle, cycle, steps, soe0=0.5, core=None):

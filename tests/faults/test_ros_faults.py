@@ -18,11 +18,10 @@ pytest.importorskip("rclpy")
 pytest.importorskip("hev_ems_msgs")
 
 from hev_ems_ros import ros_env
-from hev_ems_ros.cycles import compute_demand, load_cycle
+from hev_ems_ros.cycles import compute_demand
 from hev_ems_ros.errors import UserError
 from hev_ems_ros.plant import FALLBACK, MOTOR_TORQUE, SATURATION_FLAGS
 from hev_ems_ros.strategies.adaptive import OnlineEms
-from hev_ems_ros.vehicle import load_vehicle
 
 HERE = Path(__file__).resolve().parent
 STEPS = 100
@@ -31,14 +30,6 @@ STATUS_OK, STATUS_SATURATED, STATUS_FALLBACK = 0, 1, 2
 GRAPH, MESSAGES, PARAMS = "ROS graph: EMS silent, late or dead", "ROS messages", "ROS parameters"
 
 
-@pytest.fixture(scope="module")
-def vehicle():
-    return load_vehicle("default")
-
-
-@pytest.fixture(scope="module")
-def nedc():
-    return load_cycle("nedc")
 
 
 @pytest.fixture(scope="module")
