@@ -525,6 +525,16 @@ VEHICLE_CASES = [
 ]
 
 
+def assert_vehicle_rejected(path: Path, words) -> None:
+    """load_vehicle raises an InputFileError naming ``path`` and every one of ``words``; the CLI exits 2 alike."""
+    with pytest.raises(InputFileError) as info:
+        load_vehicle(path)
+    assert_names_file(info.value, path)
+    for word in words:
+        assert word in str(info.value), f"{word!r} missing from {info.value}"
+    assert_cli_exit_2(["fit", "--vehicle", str(path)], path, *words)
+
+
 @pytest.mark.parametrize("dotted,value,words", [
     pytest.param(dotted, value, words, id=cid, marks=pytest.mark.fault(
         case=CASE, fault=f"vehicle YAML: {fault}", expected=f"exit 2 naming the YAML and {words[0]}"))
@@ -532,12 +542,7 @@ VEHICLE_CASES = [
 def test_vehicle_named_case(tmp_path, dotted, value, words):
     path = tmp_path / "vehicle.yaml"
     path.write_text(yaml.safe_dump(_set(DEFAULT_DOC, dotted, value), sort_keys=False), encoding="utf-8")
-    with pytest.raises(InputFileError) as info:
-        load_vehicle(path)
-    assert_names_file(info.value, path)
-    for word in words:
-        assert word in str(info.value), f"{word!r} missing from {info.value}"
-    assert_cli_exit_2(["fit", "--vehicle", str(path)], path, *words)
+    assert_vehicle_rejected(path, words)
 
 
 @pytest.mark.fault(case=CASE, fault="vehicle YAML: syntax error; unknown built-in name; missing file",
@@ -574,12 +579,7 @@ def test_vehicle_raw_yaml_case(tmp_path, text, words):
     path = tmp_path / "vehicle.yaml"
     # the bad part replaces the section of the same name (YAML: the last duplicate key wins)
     path.write_text(text if text.startswith("-") else base + text, encoding="utf-8")
-    with pytest.raises(InputFileError) as info:
-        load_vehicle(path)
-    assert_names_file(info.value, path)
-    for word in words:
-        assert word in str(info.value), f"{word!r} missing from {info.value}"
-    assert_cli_exit_2(["fit", "--vehicle", str(path)], path, *words)
+    assert_vehicle_rejected(path, words)
 
 
 CSV_CASES = [
