@@ -6,7 +6,13 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 STAMP := $(VENV)/.hev-ems-installed
 
-.PHONY: setup run test lint bench reproduce reliability clean
+.PHONY: setup run test lint bench reproduce reliability clean lock
+
+# Every install pins the versions of constraints.txt (pip -c): the environment `make` builds is the
+# same on every machine. The ranges in pyproject.toml stay for users installing the package into their
+# own environment. `make lock` refreshes the file from the current venv (PyPI packages only: the
+# editable hev-ems and the locally built hev-ems-msgs are left out).
+CONSTRAINTS := constraints.txt
 
 setup: $(STAMP) ros
 
@@ -16,8 +22,8 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install -q --upgrade pip
 
-$(STAMP): pyproject.toml | $(PY)
-	$(PIP) install -q -e '.[dev]'
+$(STAMP): pyproject.toml $(CONSTRAINTS) | $(PY)
+	$(PIP) install -q -c $(CONSTRAINTS) -e '.[dev]'
 	$(PY) tools/install_data_files.py
 	touch $@
 
@@ -34,6 +40,9 @@ lint: $(STAMP) $(ROS_STAMP)
 
 clean:
 	rm -rf build $(VENV)
+
+lock: $(STAMP) $(ROS_STAMP)
+	$(PY) tools/lock.py
 
 bench: $(STAMP) $(ROS_STAMP)
 	$(PY) bench/run_all.py

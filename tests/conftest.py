@@ -46,6 +46,14 @@ def vehicle():
 
 
 @pytest.fixture(scope="session")
+def small_pack():
+    """tests/data/vehicle_small_pack.yaml: a machine that regenerates more than its pack accepts (issue 9)."""
+    from hev_ems_ros.core.vehicle import load_vehicle
+
+    return load_vehicle(REPO / "tests" / "data" / "vehicle_small_pack.yaml")
+
+
+@pytest.fixture(scope="session")
 def nedc():
     """The bundled NEDC cycle."""
     from hev_ems_ros.core.cycles import load_cycle

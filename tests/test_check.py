@@ -36,7 +36,9 @@ def checked(reference, tmp_path_factory):
 
 def test_check_reports_ems_against_the_optimum(checked):
     data, _ = checked
-    assert set(data["results"]) == {"pmp", "cvx", "dp"}
+    assert set(data["results"]) == {"pmp", "cvx", "ecms", "dp"}
+    assert data["trace_miss_steps"] == [] and data["trace_miss_energy_j"] == 0.0
+    assert "optimality_warning" in data
     for key in FIELDS:
         assert key in data["ems"], key
         for r in data["results"].values():
@@ -45,7 +47,8 @@ def test_check_reports_ems_against_the_optimum(checked):
     assert data["truncation"]["steps_recorded"] == 300 and not data["truncation"]["file_truncated"]
     # the recorded run on the plant: re-simulating its commands reproduces every recorded state
     c = data["consistency"]
-    assert c["resim_soe_max_abs_diff"] < 1e-12 and abs(c["resim_fuel_diff_g"]) < 1e-9
+    # the reference bag was recorded on another machine: its floats are compared with a tolerance
+    assert c["resim_soe_max_abs_diff"] < 1e-9 and abs(c["resim_fuel_diff_g"]) < 1e-9
     assert c["resim_flag_mismatches"] == 0 and c["replies_missing"] == 0
     assert c["demand_torque_max_abs_diff_nm"] < 1e-9
     # the score is that of the recorded states
@@ -104,16 +107,17 @@ def test_check_of_a_bag_cut_short(reference, tmp_path):
     t = result["truncation"]
     assert t["file_truncated"] and not t["complete"] and t["steps_recorded"] == rec.steps
     assert t["steps_planned"] == 300
-    assert result["consistency"]["resim_soe_max_abs_diff"] < 1e-12
+    assert result["consistency"]["resim_soe_max_abs_diff"] < 1e-9
 
 
 def test_replay_reproduces_the_recorded_commands(reference):
     r = replay_bag(reference)
     assert r["compared_steps"] == 300
-    assert r["max_abs_torque_diff_nm"] < 1e-9 and r["engine_on_mismatches"] == 0, r  # other CPUs: not bit-identical
-    assert r["reproduced"]
+    # recorded on another machine: another CPU / libm may differ in the last bits (seen: 2.3e-13 N m)
+    assert r["max_abs_torque_diff_nm"] <= 1e-9 and r["engine_on_mismatches"] == 0, r
+    assert r["reproduced"] and r["bit_identical"] == (r["max_abs_torque_diff_nm"] == 0.0)
     closed = replay_bag(reference, closed_loop=True)
-    assert closed["soe_max_abs_diff"] < 1e-12 and abs(closed["fuel_diff_g"]) < 1e-9 and closed["reproduced"]
+    assert closed["soe_max_abs_diff"] <= 1e-9 and abs(closed["fuel_diff_g"]) < 1e-9 and closed["reproduced"]
 
 
 def test_replay_notices_a_different_strategy(reference, tmp_path):
@@ -132,9 +136,21 @@ def test_check_and_replay_commands(reference, tmp_path, capsys):
     data = json.loads(capsys.readouterr().out)
     assert "ems" in data and "pmp" in data["results"] and "dp" not in data["results"]
     assert cli.main(["replay", str(reference)]) == 0
-    assert "reproduced exactly" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert ("reproduced exactly" in out) == replay_bag(reference)["bit_identical"]
+    assert "reproduced exactly" in out or "reproduced (largest difference " in out
     assert cli.main(["replay", str(reference), "--json", "--closed-loop"]) == 0
     assert json.loads(capsys.readouterr().out)["closed_loop"] is True
+
+
+def test_replay_verdict_says_exactly_only_when_bit_identical():
+    from hev_ems_ros.cli.replay import verdict
+
+    base = {"reproduced": True, "bit_identical": True, "largest_difference": 0.0}
+    assert verdict(base) == "reproduced exactly"
+    assert verdict({**base, "bit_identical": False, "largest_difference": 2.27e-13}) == \
+        "reproduced (largest difference 2.27e-13)"
+    assert verdict({**base, "reproduced": False, "bit_identical": False}) == "differences found"
 
 
 def test_check_of_a_file_that_is_not_a_recording(tmp_path, capsys):

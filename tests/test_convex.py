@@ -146,20 +146,27 @@ def test_energy_surplus_brake_reward_keeps_relaxation_tight(insight):
 # -- infeasible and failing problems --------------------------------------------------------------
 
 
-def test_torque_beyond_both_machines_names_the_step(insight):
+def test_torque_beyond_both_machines_is_clipped_not_infeasible(insight):
+    # issue 9: a step beyond the machines (the engine off there) is cut to what they give
     vehicle, demand, model = insight
     data = step_data(vehicle, demand, np.zeros(demand.steps, bool), model)
-    k = int(np.argmax(demand.shaft_torque_nm > data.k_em * data.machine_torque_max_nm + 1e-6))
-    with pytest.raises(InfeasibleError, match=rf"step {k} \(t = {demand.time_s[k]:g} s\).*engine off"):
-        solve_convex(vehicle, demand, 0.5, np.zeros(demand.steps, bool), model)
+    beyond = demand.shaft_torque_nm > data.k_em * data.machine_torque_max_nm + 1e-6
+    assert beyond.any()
+    k = int(np.argmax(beyond))
+    on = np.ones(demand.steps, bool)
+    on[k] = False
+    res = solve_convex(vehicle, demand, 0.5, on, model)
+    assert res.info["status"] == "optimal" and res.info["demand_cut_steps"] >= 1
+    assert res.controls.motor_torque_nm[k] == pytest.approx(float(data.machine_torque_max_nm[k]), rel=1e-6)
 
 
-def test_battery_power_limit_names_the_step(insight):
+def test_frozen_battery_limit_is_clipped_not_infeasible(insight):
+    # a frozen battery too weak for some steps: the program gives what it can there (issue 9)
     vehicle, demand, model = insight
     on = demand.shaft_torque_nm * demand.shaft_speed_radps > 3000.0
     weak = replace(model, i_max_a=10.0)
-    with pytest.raises(InfeasibleError, match=r"step \d+ \(t = .* s\): needs at least .* discharge limit"):
-        solve_convex(vehicle, demand, 0.5, on, weak)
+    res = solve_convex(vehicle, demand, 0.5, on, weak)
+    assert res.info["status"] == "optimal" and res.info["demand_cut_steps"] > 0
 
 
 def test_soe_target_reachability_is_exact(insight):

@@ -70,7 +70,7 @@ def write_csv(tmp_path: Path, text: str, name: str = "c.csv") -> Path:
 
 def test_bundled_names_and_files():
     assert bundled_cycle_names() == BUNDLED_CYCLES
-    assert len(BUNDLED_CYCLES) == 9
+    assert len(BUNDLED_CYCLES) == 10
     for name in BUNDLED_CYCLES:
         assert (REPO / "cycles" / f"{name}.csv").is_file()
         c = load_cycle(name)
@@ -95,7 +95,7 @@ def test_reference_figures():
     """Published figures (SOURCES.md): distance km and v_max km/h."""
     figures = {"nedc": (11.007, 120.0), "wltc_class3b": (23.266, 131.3), "artemis_urban": (4.874, 57.7),
                "artemis_motorway_150": (29.547, 150.4), "udds": (11.99, 91.2), "hwfet": (16.51, 96.4),
-               "ftp75": (17.77, 91.2)}
+               "ftp75": (17.77, 91.2), "us06": (12.89, 129.2)}
     for name, (km, vmax) in figures.items():
         d = describe(load_cycle(name))
         assert d["distance_km"] == pytest.approx(km, rel=1e-3), name

@@ -29,9 +29,41 @@ def demand_of(vehicle, speeds_kmh):
     return compute_demand(cycle, vehicle)
 
 
-def brute_force(vehicle, demand, table, soe0):
-    """Minimum raw fuel over all sequences of the table's controls, each step clean on the plant
-    (no saturation, demand met), final SoE >= SoE_0."""
+def plant_extremes(vehicle, demand, table, k, soe, plant):
+    """The battery-limited controls of step k at this SoE, found with the PLANT's own torque rule
+    (``plant._solve_torque`` on the table's regeneration / hybrid torque range): most regeneration the
+    battery accepts (rest on the brake), most electric traction and most charge with the engine on."""
+    from hev_ems_ros.core.plant import _solve_torque
+
+    k_em = vehicle.machine.speed_ratio_to_engine
+    w_e = k_em * float(demand.shaft_speed_radps[k])
+    t = float(demand.shaft_torque_nm[k])
+    p_lo, p_hi = plant._pack.power_bounds(soe, float(demand.dt_s[k]))[:2]
+    pe, aux = vehicle.machine.electric_power_w_scalar, vehicle.accessory_power_w
+    valid = table.valid[k]
+    out = []
+    if w_e <= 0.0:
+        return out
+    if t < 0:
+        off = valid & (table.engine_torque_nm[k] == 0)
+        lo = float(table.motor_torque_nm[k][off].min())
+        on = bool(table.engine_on[k][off][0])
+        te = _solve_torque(pe, w_e, p_lo - aux, lo, 0.0, keep_below=False)
+        out.append((on, 0.0, te, min(t - k_em * te, 0.0)))
+        return out
+    hyb = valid & table.engine_on[k] & (table.engine_torque_nm[k] > 0)
+    if hyb.any():
+        lo, hi = float(table.motor_torque_nm[k][hyb].min()), float(table.motor_torque_nm[k][hyb].max())
+        for target, below in ((p_hi, True), (p_lo, False)):
+            te = _solve_torque(pe, w_e, target - aux, lo, hi, keep_below=below)
+            out.append((True, t - k_em * te, te, 0.0))
+    return out
+
+
+def brute_force(vehicle, demand, table, soe0, extremes=True):
+    """Minimum raw fuel over all sequences of the table's controls (and, ``extremes``, the battery-limited
+    controls at the SoE reached, ``plant_extremes``), each step clean on the plant (no saturation, demand
+    met), final SoE >= SoE_0."""
     plant = Plant(vehicle)
     best = [np.inf, None]
 
@@ -40,12 +72,14 @@ def brute_force(vehicle, demand, table, soe0):
             if soe >= soe0 and fuel < best[0]:
                 best[:] = [fuel, seq]
             return
-        for u in np.flatnonzero(table.valid[k]):
-            r = plant.step(demand, k, soe, bool(table.engine_on[k, u]), float(table.engine_torque_nm[k, u]),
-                           float(table.motor_torque_nm[k, u]), float(table.brake_torque_nm[k, u]),
-                           engine_was_on=was_on)
+        cands = [(bool(table.engine_on[k, u]), float(table.engine_torque_nm[k, u]), float(table.motor_torque_nm[k, u]),
+                  float(table.brake_torque_nm[k, u])) for u in np.flatnonzero(table.valid[k])]
+        if extremes:
+            cands += plant_extremes(vehicle, demand, table, k, soe, plant)
+        for u, c in enumerate(cands):
+            r = plant.step(demand, k, soe, *c, engine_was_on=was_on)
             if r.flags == 0:
-                rec(k + 1, r.soe, fuel + r.fuel_rate_gps * float(demand.dt_s[k]) + r.start_fuel_g, seq + [int(u)],
+                rec(k + 1, r.soe, fuel + r.fuel_rate_gps * float(demand.dt_s[k]) + r.start_fuel_g, seq + [u],
                     r.engine_on)
 
     rec(0, soe0, 0.0, [], False)
@@ -80,6 +114,34 @@ def test_dp_matches_brute_force(vehicle, scale, speeds, soe0, onoff):
     assert res.info["dp_plant_soe_mismatch"] < 1e-12
     if not onoff:
         assert res.controls.engine_on.all()
+
+
+def test_dp_without_extremes_matches_the_fixed_grid(vehicle):
+    # the DP before issue 9 (fixed regeneration levels only) is the optimum of that grid, and worse
+    veh = small_battery(vehicle, 300)
+    demand = demand_of(veh, [60, 55, 50, 52, 54, 56, 58])
+    kw = {"n_torque": 4, "n_brake": 2, "map_knots": False}
+    table = dp.candidate_controls(veh, demand, True, **kw)
+    fixed = brute_force(veh, demand, table, 0.4, extremes=False)
+    res = dp.solve_dp(veh, demand, soe0=0.4, n_soe=2000, progress=False, battery_extremes=False, **kw)
+    assert fixed - 1e-9 <= res.info["fuel_g"] <= fixed * (1 + 1e-6) + 1e-9
+    best = brute_force(veh, demand, table, 0.4)
+    assert best < fixed * 0.95  # regeneration at the battery's limit saves fuel here
+
+
+def test_small_pack_regeneration_at_the_battery_limit(small_pack):
+    # issue 9: the machine regenerates more than the pack accepts; the DP's extremes take what it accepts
+    veh = small_pack
+    demand = compute_demand(load_cycle("us06"), veh)
+    demand = dataclasses.replace(demand, **{f: getattr(demand, f)[:120] for f in (
+        "time_s", "dt_s", "speed_mps", "accel_mps2", "gear", "wheel_speed_radps", "wheel_torque_nm", "gear_ratio",
+        "gearbox_efficiency", "shaft_speed_radps", "shaft_torque_nm")})
+    old = dp.solve_dp(veh, demand, n_soe=1000, progress=False, battery_extremes=False)
+    new = dp.solve_dp(veh, demand, n_soe=1000, progress=False)
+    assert new.info["battery_limited_steps"] > 0
+    assert new.info["fuel_g"] < old.info["fuel_g"]
+    assert new.info["dp_plant_soe_mismatch"] < 1e-12 and new.info["plant_flags_any"] & UNMET_DEMAND == 0
+    assert new.info["dp_cost_g"] == pytest.approx(new.info["fuel_g"], rel=1e-12)
 
 
 @pytest.mark.parametrize("onoff", [True, False])
@@ -186,10 +248,18 @@ def test_engine_always_on(vehicle, nedc_default):
     assert res.info["soe_final"] >= 0.5 - 1e-9
 
 
-def test_demand_beyond_both_machines(vehicle):
-    demand = demand_of(vehicle, [10, 12, 14, 80, 80])  # step 2: +66 km/h in one second
-    with pytest.raises(InfeasibleError, match=r"step 2 \(t = 2 s\)"):
-        dp.solve_dp(vehicle, demand, n_soe=100, progress=False)
+def test_demand_beyond_both_machines_is_a_trace_miss(vehicle):
+    # step 2: +66 km/h in one second. Beyond engine + machine from any SoE: a trace-miss step, where the
+    # DP (like every method) gives the most it can; the rest is optimised as usual
+    demand = demand_of(vehicle, [10, 12, 14, 80, 80])
+    res = dp.solve_dp(vehicle, demand, n_soe=100, progress=False)
+    assert res.info["trace_miss_steps"] == [[2, 2]] and res.info["trace_miss_energy_j"] > 0
+    plant = Plant(vehicle).simulate(demand, res.controls, 0.5)
+    assert not plant.demand_met[2] and plant.demand_met[[0, 1, 3]].all()
+    w = demand.shaft_speed_radps[2]
+    assert res.controls.engine_on[2] and res.controls.engine_torque_nm[2] == pytest.approx(
+        float(vehicle.engine.max_torque_nm(w)))
+    assert plant.motor_torque_nm[2] == pytest.approx(float(vehicle.machine.max_torque_nm(w)))
 
 
 def test_final_soe_unreachable(vehicle):

@@ -37,18 +37,20 @@ def test_solve_all_methods_json_contract_and_export(short_cycle, tmp_path, capsy
     data = run_json(capsys, "--cycle", str(short_cycle), "--method", "all", "--export", str(tmp_path))
     assert {"cycle", "vehicle", "engine_onoff", "distance_km"} <= set(data)
     assert data["engine_onoff"] is True and data["distance_km"] == pytest.approx(1.0146, rel=1e-3)
-    assert set(data["results"]) == {"pmp", "cvx", "dp"}
+    assert set(data["results"]) == {"pmp", "cvx", "ecms", "dp"}
+    assert data["trace_miss_steps"] == [] and data["trace_miss_energy_j"] == 0.0
+    assert "optimality_warning" in data
     for name, r in data["results"].items():
         assert PER_METHOD <= set(r), name
         assert r["feasible"] is True
     assert "equivalence_factor" in data["results"]["pmp"]
     # DP is the reference: the others are no cheaper than it beyond the charge-correction noise
     dp = data["results"]["dp"]["fuel_corrected_l_per_100km"]
-    for m in ("pmp", "cvx"):
+    for m in ("pmp", "cvx", "ecms"):
         assert data["results"][m]["fuel_corrected_l_per_100km"] >= dp * 0.995
         assert "gap_to_dp_pct" in data["results"][m]
     files = sorted(p.name for p in tmp_path.glob("*.csv"))
-    assert files == ["nedc_200_cvx.csv", "nedc_200_dp.csv", "nedc_200_pmp.csv"]
+    assert files == ["nedc_200_cvx.csv", "nedc_200_dp.csv", "nedc_200_ecms.csv", "nedc_200_pmp.csv"]
     with (tmp_path / "nedc_200_dp.csv").open() as f:
         rows = list(csv.reader(f))
     assert tuple(rows[0]) == TRAJECTORY_COLUMNS and len(rows) == 201  # header + 200 steps

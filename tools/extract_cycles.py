@@ -37,6 +37,7 @@ REFERENCE = {
     "udds": (11.99, 91.2),
     "ftp75": (17.77, 91.2),
     "hwfet": (16.51, 96.4),
+    "us06": (12.89, 129.2),
 }
 
 # carculator-utils column -> bundled name
@@ -155,7 +156,8 @@ def main() -> int:
     sources = [dirs["wltp"] / "cycles" / "nedc.py", dirs["wltp"] / "cycles" / "class3.py",
                dirs["carculator_utils"] / "data" / "driving_cycles" / "car.csv",
                dirs["fastsim"] / "resources" / "cycles" / "udds.csv",
-               dirs["fastsim"] / "resources" / "cycles" / "hwfet.csv"]
+               dirs["fastsim"] / "resources" / "cycles" / "hwfet.csv",
+               dirs["fastsim"] / "resources" / "cycles" / "us06.csv"]
     site = dirs["wltp"].parent
     for p in sources:
         print(f"sha256 {sha256(p)}  {p.relative_to(site) if p.is_relative_to(site) else p}")
@@ -166,6 +168,7 @@ def main() -> int:
     cycles["udds"] = fastsim_kmh(dirs["fastsim"], "udds")
     cycles["ftp75"] = ftp75(cycles["udds"])
     cycles["hwfet"] = fastsim_kmh(dirs["fastsim"], "hwfet")
+    cycles["us06"] = fastsim_kmh(dirs["fastsim"], "us06")
     for name in REFERENCE:
         write(args.out, name, cycles[name])
         print(check(name, cycles[name]))

@@ -12,11 +12,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "check", help="check a recorded run against the offline optimum (needs only the bag)",
         description="Rebuild vehicle and cycle from the bag, score the recorded run on the plant (and re-simulate "
-        "its commands to confirm), solve the same demand offline with PMP, convex and DP, and report the EMS's "
-        "gap to DP in charge-corrected fuel.")
+        "its commands to confirm), solve the same demand offline with PMP, convex, ECMS and DP, and report the "
+        "EMS's gap to DP in charge-corrected fuel.")
     p.add_argument("bag", type=Path, help="MCAP file or rosbag2 folder (ros2 bag record): hev-ems run's, or any "
                    "with /hev/demand and /hev/state or /hev/torque_split")
-    p.add_argument("--method", default="all", help="offline methods: pmp, cvx, dp, all or a comma list")
+    p.add_argument("--method", default="all", help="offline methods: pmp, cvx, ecms, dp, all or a comma list")
     p.add_argument("--no-start-cost", action="store_true",
                    help="score the run and solve the optimum with engine starts free and no min times "
                    "(the paper's setting)")

@@ -25,6 +25,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def verdict(r: dict) -> str:
+    """"reproduced exactly" only when bit-identical; within 1e-9 "reproduced (largest difference X)"."""
+    if r["bit_identical"]:
+        return "reproduced exactly"
+    if r["reproduced"]:
+        return f"reproduced (largest difference {r['largest_difference']:.3g})"
+    return "differences found"
+
+
 def run(args: argparse.Namespace) -> int:
     from hev_ems_ros.core.replay import replay_bag
 
@@ -37,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     print(f"replay of {r['bag']} ({r['cycle']}, {r['steps']} steps, strategy {r['strategy']}, "
           f"{'closed loop' if r['closed_loop'] else 'open loop'}): "
-          f"{'reproduced exactly' if r['reproduced'] else 'differences found'}")
+          f"{verdict(r)}")
     print(f"  largest torque difference {r['max_abs_torque_diff_nm']:.3g} N m"
           + (f" (step {r['worst_step']})" if r["worst_step"] is not None else "")
           + f", engine on/off mismatches {r['engine_on_mismatches']}, status mismatches {r['status_mismatches']}, "

@@ -92,14 +92,21 @@ def print_check(data: dict, out=None) -> None:
     if data.get("offline_error"):
         print(f"check: {data['cycle']}: no offline reference ({data['offline_error']}); EMS fuel not corrected",
               file=out)
+    elif data.get("s_ref") is None:
+        print(f"check: {data['cycle']}, {data['distance_km']:.3f} km, no charge correction (no equivalence factor)",
+              file=out)
     else:
         print(f"check: {data['cycle']}, {data['distance_km']:.3f} km, s_ref {data['s_ref']:.4f} "
               f"(charge-corrected to SoE {data['soe_initial']:.3f})", file=out)
     print(f"  {'':14s} {'L/100km':>8s} {'corr.':>8s} {'gap DP %':>8s} {'SoE end':>8s} {'on %':>6s} {'starts':>6s} "
           f"{'feasible':>8s}", file=out)
     rows = [("EMS (online)", data["ems"])] + [(
-        {"pmp": "PMP offline", "cvx": "convex", "dp": "DP"}.get(k, k), v) for k, v in data["results"].items()]
+        {"pmp": "PMP offline", "cvx": "convex", "ecms": "ECMS offline", "dp": "DP"}.get(k, k), v)
+        for k, v in data["results"].items()]
     for label, r in rows:
+        if "error" in r:
+            print(f"  {label:14s} failed: {r['error']}", file=out)
+            continue
         gap = r.get("gap_to_dp_pct")
         gap_s = f"{gap:8.2f}" if gap is not None else f"{'-':>8s}"
         print(f"  {label:14s} {r['fuel_l_per_100km']:8.3f} {r['fuel_corrected_l_per_100km']:8.3f} {gap_s} "
@@ -122,6 +129,9 @@ def print_check(data: dict, out=None) -> None:
     if data.get("foreign_replies"):
         print(f"  note: the sim ignored {data['foreign_replies']} foreign EMS replies (another run id or another "
               "publisher than the pinned EMS; never applied)", file=out)
+    from .solve import print_offline_notes
+
+    print_offline_notes(data, out)
     c = data["consistency"]
     if c["resim_soe_max_abs_diff"] > 1e-9 or c["replies_missing"]:
         print(f"  note: re-simulation differs by {c['resim_soe_max_abs_diff']:.3g} in SoE; "

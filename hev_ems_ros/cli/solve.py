@@ -12,13 +12,13 @@ from hev_ems_ros.core.offline import METHODS, export, solve_offline
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "solve", help="offline optimum of a cycle: pmp, cvx, dp or all",
+        "solve", help="offline optimum of a cycle: pmp, cvx, ecms, dp or all",
         description="Solve the energy management of one cycle offline and score each method on the original "
         "plant: fuel (g, L/100 km, charge-corrected), SoE, CPU time. With on/off, cvx uses PMP's on/off "
-        "sequence (the paper's PMP/CVX).")
+        "sequence (the paper's PMP/CVX); ecms minimises the Hamiltonian on the original maps (a bound for the DP).")
     p.add_argument("--cycle", default="nedc", help="bundled cycle name or CSV file (default: nedc)")
     p.add_argument("--vehicle", default=None, help="built-in vehicle name or YAML file (default: built-in)")
-    p.add_argument("--method", default="all", help="pmp, cvx, dp, all, or a comma list (default: all)")
+    p.add_argument("--method", default="all", help="pmp, cvx, ecms, dp, all, or a comma list (default: all)")
     p.add_argument("--no-engine-onoff", action="store_true", help="engine always on (the paper's case 1)")
     p.add_argument("--soe0", type=float, default=0.5, help="initial SoE, also the final target (default 0.5)")
     p.add_argument("--dp-soe-points", type=int, default=None, help="DP SoE grid size (default: the DP's own)")
@@ -60,18 +60,23 @@ def parse_grid(text: str) -> list[int]:
 
 def print_table(result: dict, out=None) -> None:
     out = out or sys.stdout  # looked up at call time (pytest swaps it)
+    s_ref = result["s_ref"]
     print(f"cycle {result['cycle']}, vehicle {result['vehicle']}, {result['distance_km']:.3f} km, engine "
           f"{'on/off' if result['engine_onoff'] else 'always on'}, SoE0 {result['soe_initial']:.3f}, "
-          f"s_ref {result['s_ref']:.4f}, {start_model_text(result.get('start_model'))}", file=out)
+          f"s_ref {'-' if s_ref is None else f'{s_ref:.4f}'}, {start_model_text(result.get('start_model'))}", file=out)
     print(f"{'method':8s} {'fuel g':>9s} {'L/100km':>8s} {'corr.':>8s} {'gap DP %':>8s} {'SoE end':>8s} "
           f"{'SoE min':>8s} {'SoE max':>8s} {'on %':>6s} {'starts':>6s} {'CPU s':>8s} {'feasible':>8s}", file=out)
     for name, r in result["results"].items():
+        if "error" in r:
+            print(f"{name:8s} failed: {r['error']}", file=out)
+            continue
         gap = r.get("gap_to_dp_pct")
         gap_s = f"{gap:8.3f}" if gap is not None else f"{'-':>8s}"
         print(f"{name:8s} {r['fuel_g']:9.2f} {r['fuel_l_per_100km']:8.3f} {r['fuel_corrected_l_per_100km']:8.3f} "
               f"{gap_s} {r['soe_final']:8.4f} {r['soe_min']:8.4f} {r['soe_max']:8.4f} "
               f"{100 * r['engine_on_fraction']:6.1f} {r.get('engine_starts', 0):6d} {r['cpu_s']:8.4f} "
               f"{str(r['feasible']):>8s}", file=out)
+    print_offline_notes(result, out)
 
 
 def start_model_text(start: dict | None) -> str:
@@ -80,6 +85,22 @@ def start_model_text(start: dict | None) -> str:
         return "no start cost"
     return (f"start {start['fuel_g']:.3g} g + {start['electric_energy_j']:.0f} J, min on/off "
             f"{start['min_on_s']:g}/{start['min_off_s']:g} s")
+
+
+def print_offline_notes(result: dict, out=None) -> None:
+    """Trace-miss steps, notes and the optimality warning of a solve / check result."""
+    out = out or sys.stdout
+    if result.get("trace_miss_steps"):
+        ranges = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in result["trace_miss_steps"][:10])
+        more = len(result["trace_miss_steps"]) - 10
+        print(f"trace miss: {result['trace_miss_step_count']} steps ask for more than engine + machine + battery "
+              f"can give ({ranges}{f', ... {more} more ranges' if more > 0 else ''}), at least "
+              f"{result['trace_miss_energy_j'] / 1000.0:.1f} kJ missing at the wheel; every method gives the most "
+              f"it can there (its unmet steps count only the others)", file=out)
+    for note in result.get("notes", []):
+        print(f"note: {note}", file=out)
+    if result.get("optimality_warning"):
+        print(f"WARNING: {result['optimality_warning']}", file=out)
 
 
 def run(args: argparse.Namespace) -> int:

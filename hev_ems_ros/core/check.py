@@ -3,8 +3,8 @@
 ``check_bag(path)`` reads the bag (``BagReader``), rebuilds the vehicle from the attached files
 and the cycle from the attached CSV, takes the recorded demand, commands and states per step,
 scores the recorded run on the states (``evaluate.score_result``), re-simulates the commands
-on the plant to check that they agree, runs ``solve_offline`` (pmp, cvx, dp) on the same demand
-and returns the JSON of docs/DESIGN.md: the ``solve`` fields, ``results`` (pmp, cvx, dp), ``ems``
+on the plant to check that they agree, runs ``solve_offline`` (pmp, cvx, ecms, dp) on the same demand
+and returns the JSON of docs/DESIGN.md: the ``solve`` fields, ``results`` (pmp, cvx, ecms, dp), ``ems``
 (the recorded run, same fields) and ``gap_to_dp_pct`` (charge-corrected fuel, EMS vs DP), plus
 fallback and saturation counts (``fallback_steps``; ``fallback_step_ranges``: the steps whose state
 carries FLAG_FALLBACK, as inclusive [first, last] ranges), ``truncation`` and ``consistency``.
@@ -32,6 +32,7 @@ from .bag import RUN_METADATA, RunInfo
 from .errors import UserError
 from .plant import FALLBACK, UNMET_DEMAND, Controls, Plant, PlantResult, engine_starts, start_fuel_g
 from .recorded import model_agreement, own_replies
+from .trace_miss import step_ranges, unmet_beyond
 
 
 @dataclass
@@ -247,7 +248,7 @@ def _ems_summary(score, rec: Recording) -> dict[str, Any]:
     return out
 
 
-def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "dp"),
+def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "ecms", "dp"),
                     dp_options: dict | None = None) -> tuple[dict[str, Any], Any, PlantResult]:
     """(JSON dict, OfflineRun, the recorded run as PlantResult)."""
     from .evaluate import score_result
@@ -260,7 +261,7 @@ def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "d
     try:
         offline = solve_offline(rec.vehicle, rec.demand, methods, engine_onoff=True, soe0=rec.soe0,
                                 dp_options=dp_options, progress=False)
-    except UserError as exc:  # e.g. a short (truncated) run whose final SoE target no strategy can reach
+    except UserError as exc:  # a bad argument; a method's own failure is reported per method instead
         offline, offline_error = None, str(exc)
     score = score_result(rec.vehicle, rec.demand, result, rec.soe0, s_ref=offline.s_ref if offline else None)
     if offline is not None:
@@ -269,10 +270,15 @@ def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "d
         data = {"cycle": rec.cycle.name, "vehicle": rec.vehicle.name, "engine_onoff": True,
                 "distance_km": rec.demand.distance_m / 1000.0, "soe_initial": rec.soe0, "s_ref": None,
                 "charge_correction": "none: the offline reference failed", "results": {},
-                "offline_error": offline_error}
+                "offline_error": offline_error, "trace_miss_steps": [], "trace_miss_step_count": 0,
+                "trace_miss_energy_j": 0.0, "optimality_warning": None, "notes": []}
     data["cycle"] = rec.cycle.name
     data["vehicle_source"] = rec.source.get("vehicle_from") or f"bag:{rec.path.name}"
     ems = _ems_summary(score, rec)
+    if offline is not None:
+        ems["unmet_steps_with_trace_miss"] = ems["unmet_steps"]
+        ems["unmet_steps"] = unmet_beyond(result.demand_met, offline.miss)
+        ems["feasible"] = ems["unmet_steps"] == 0
     gap = None
     if offline is not None and "dp" in offline.runs:
         dp = offline.runs["dp"].score.fuel_corrected_g
@@ -307,15 +313,6 @@ def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "d
     return data, offline, result
 
 
-def step_ranges(steps: np.ndarray) -> list[list[int]]:
-    """Sorted step indices as inclusive [first, last] ranges of consecutive steps."""
-    out: list[list[int]] = []
-    for k in np.asarray(steps, dtype=int).tolist():
-        if out and k == out[-1][1] + 1:
-            out[-1][1] = k
-        else:
-            out.append([k, k])
-    return out
 
 
 def _saturation_mask() -> int:
@@ -324,7 +321,8 @@ def _saturation_mask() -> int:
     return SATURATION_FLAGS
 
 
-def check_bag(path: str | Path, *, methods: tuple[str, ...] = ("pmp", "cvx", "dp"), dp_options: dict | None = None,
+def check_bag(path: str | Path, *, methods: tuple[str, ...] = ("pmp", "cvx", "ecms", "dp"),
+              dp_options: dict | None = None,
               plot: str | Path | None = None, export_dir: str | Path | None = None, vehicle=None, cycle=None,
               soe0: float | None = None, start_cost: bool = True) -> dict[str, Any]:
     """Check a recorded run (see the module docstring); optionally plot and export trajectories.

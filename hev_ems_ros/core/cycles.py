@@ -30,6 +30,7 @@ BUNDLED_CYCLES = (
     "udds",
     "ftp75",
     "hwfet",
+    "us06",
 )
 
 REQUIRED_COLUMNS = ("time_s", "speed_kmh")

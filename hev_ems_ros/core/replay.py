@@ -120,6 +120,13 @@ def replay_recording(rec: Recording, *, closed_loop: bool = False, core_factory=
                        "fuel_g": fuel, "fuel_g_recorded": rec_fuel, "fuel_diff_g": fuel - rec_fuel})
     result["reproduced"] = (result["max_abs_torque_diff_nm"] <= 1e-9 and result["engine_on_mismatches"] == 0
                             and (not closed_loop or result["soe_max_abs_diff"] <= 1e-9))
+    # bit-identical: every torque, the equivalence factor and (closed loop) the SoE exactly as recorded
+    result["bit_identical"] = (result["reproduced"] and result["max_abs_torque_diff_nm"] == 0.0
+                               and result["equivalence_factor_max_abs_diff"] == 0.0
+                               and result["status_mismatches"] == 0
+                               and (not closed_loop or result["soe_max_abs_diff"] == 0.0))
+    result["largest_difference"] = max(result["max_abs_torque_diff_nm"], result["equivalence_factor_max_abs_diff"],
+                                       result.get("soe_max_abs_diff", 0.0))
     return result
 
 

@@ -23,11 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from .cycles import bundled_cycle_names, compute_demand, load_cycle
-from .offline import OfflineRun, solve_offline
+from .offline import OPTIMALITY_TOLERANCE_PCT, OfflineRun, solve_offline
 from .vehicle import load_vehicle
 
 PAPER_CYCLES = ("nedc", "artemis_urban", "artemis_rural", "artemis_motorway_130")
-LABELS = {True: {"cvx": "PMP/CVX", "dp": "DP", "pmp": "PMP_CO"}, False: {"cvx": "CVX", "dp": "DP", "pmp": "PMP_CO"}}
+LABELS = {True: {"cvx": "PMP/CVX", "dp": "DP", "pmp": "PMP_CO", "ecms": "ECMS (maps)"},
+          False: {"cvx": "CVX", "dp": "DP", "pmp": "PMP_CO", "ecms": "ECMS (maps)"}}
 DEFAULT_VEHICLES = ("default", "insight")
 GAP_TARGET_PCT = 0.5
 
@@ -41,11 +42,14 @@ def _table(runs: dict[tuple[str, bool], OfflineRun], cycles, onoff: bool) -> lis
              "|---|---|---|---|---|---|---|---|"]
     for c in cycles:
         run = runs[(c, onoff)]
-        for m in ("cvx", "dp", "pmp"):
+        for m in ("cvx", "dp", "pmp", "ecms"):
+            if m not in run.runs:
+                lines.append(f"| {c} | {LABELS[onoff][m]} | failed: {run.errors.get(m, '?')} | | | | |")
+                continue
             r = run.runs[m]
             gap = run.gap_to_dp_pct(m)
             lines.append(f"| {c} | {LABELS[onoff][m]} | {r.strategy.cpu_s:.3f} | {r.score.fuel_l_per_100km:.3f} | "
-                         f"{r.score.fuel_corrected_l_per_100km:.3f} | {'-' if m == 'dp' else f'{gap:+.3f}'} | "
+                         f"{r.score.fuel_corrected_l_per_100km:.3f} | {'-' if m == 'dp' or gap is None else f'{gap:+.3f}'} | "
                          f"{r.score.soe_final:.4f} | {r.score.engine_starts} |")
     return lines
 
@@ -291,29 +295,51 @@ def _reproduce(out_dir: Path, vehicles, progress, cycles, grid) -> Path:
         md += _table(runs, PAPER_CYCLES, True)
         md += ["", "### Optimality on every bundled cycle (corrected fuel, gap to DP in %; target within "
                f"{GAP_TARGET_PCT} %)", "",
-               "| cycle | DP always on L/100km | CVX gap | PMP gap | DP on/off L/100km | PMP/CVX gap | PMP gap | "
-               "PMP+losses gap | on/off saving % |",
-               "|---|---|---|---|---|---|---|---|---|"]
+               "| cycle | DP always on L/100km | CVX gap | PMP gap | ECMS gap | DP on/off L/100km | PMP/CVX gap | "
+               "PMP gap | ECMS gap | PMP+losses gap | on/off saving % | trace-miss steps |",
+               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         worst = 0.0
+        ecms_gaps: list[float] = []
         for c in all_cycles:
             a, b = runs[(c, False)], runs[(c, True)]
             gaps = [a.gap_to_dp_pct("cvx"), a.gap_to_dp_pct("pmp"), b.gap_to_dp_pct("cvx"), b.gap_to_dp_pct("pmp")]
             worst = max(worst, *[abs(g) for g in gaps if g is not None])
+            eg = [a.gap_to_dp_pct("ecms"), b.gap_to_dp_pct("ecms")]
+            ecms_gaps += [g for g in eg if g is not None]
+            fmt = lambda g: "failed" if g is None else f"{g:+.3f}"  # noqa: E731
             lossy = solve_offline(vehicle, b.demand, ("pmp",), engine_onoff=True, soe0=b.soe0, model=b.model,
                                   pmp_battery_losses=True).runs["pmp"].score.fuel_corrected_g
             dp_b = b.runs["dp"].score.fuel_corrected_g
             saving = 100 * (1 - dp_b / a.runs["dp"].score.fuel_corrected_g)
-            md.append(f"| {c} | {a.runs['dp'].score.fuel_corrected_l_per_100km:.3f} | {gaps[0]:+.3f} | "
-                      f"{gaps[1]:+.3f} | "
-                      f"{b.runs['dp'].score.fuel_corrected_l_per_100km:.3f} | {gaps[2]:+.3f} | {gaps[3]:+.3f} | "
-                      f"{100 * (lossy - dp_b) / dp_b:+.3f} | {saving:.1f} |")
+            md.append(f"| {c} | {a.runs['dp'].score.fuel_corrected_l_per_100km:.3f} | {fmt(gaps[0])} | "
+                      f"{fmt(gaps[1])} | {fmt(eg[0])} | {b.runs['dp'].score.fuel_corrected_l_per_100km:.3f} | "
+                      f"{fmt(gaps[2])} | {fmt(gaps[3])} | {fmt(eg[1])} | {100 * (lossy - dp_b) / dp_b:+.3f} | "
+                      f"{saving:.1f} | {b.miss.count if b.miss is not None else 0} |")
         md += ["", f"Largest |gap| to DP of the default methods: {worst:.3f} % "
                f"({'within' if worst <= GAP_TARGET_PCT else 'OUTSIDE'} the {GAP_TARGET_PCT} % target). "
-               "PMP+losses: `hev-ems solve --battery-losses` (the Hamiltonian with the battery losses, on/off).", ""]
-        unmet = [f"{c}/{'on-off' if o else 'always-on'}/{m} ({r.score.unmet_steps} steps)"
-                 for (c, o), run in runs.items() for m, r in run.runs.items() if not r.score.feasible]
-        md += [f"Every method met the demand on the plant at every step of all {2 * len(all_cycles)} runs."
-               if not unmet else f"Runs with unmet demand on the plant: {', '.join(unmet)}.", ""]
+               "PMP+losses: `hev-ems solve --battery-losses` (the Hamiltonian with the battery losses, on/off). "
+               "ECMS (maps): `hev-ems solve --method ecms`, the Hamiltonian minimised on the original maps "
+               "(strategies/ecms.py), a bound for the DP: "
+               + (f"gap to DP from {min(ecms_gaps):+.3f} to {max(ecms_gaps):+.3f} %." if ecms_gaps else "no run."),
+               ""]
+        warnings = [f"{c}/{'on-off' if o else 'always-on'}: {run.optimality_warning}"
+                    for (c, o), run in runs.items() if run.optimality_warning]
+        md += ([f"Optimality warnings (a method below the DP by more than {OPTIMALITY_TOLERANCE_PCT} %, corrected): "
+                + "; ".join(warnings) + "."] if warnings else
+               [f"No method beat the DP by more than {OPTIMALITY_TOLERANCE_PCT} % (corrected) in any run."]) + [""]
+        unmet = [f"{c}/{'on-off' if o else 'always-on'}/{m} ({r.unmet_steps} steps)"
+                 for (c, o), run in runs.items() for m, r in run.runs.items() if not r.feasible]
+        failed = [f"{c}/{'on-off' if o else 'always-on'}/{m}: {e}" for (c, o), run in runs.items()
+                  for m, e in run.errors.items()]
+        miss = sorted({f"{c} ({run.miss.count} steps)" for (c, o), run in runs.items()
+                       if run.miss is not None and run.miss.count})
+        md += [f"Every method met the demand on the plant at every step of all {2 * len(all_cycles)} runs"
+               + (f", apart from the trace-miss steps (beyond engine + machine + battery; every method gives the "
+                  f"most it can there): {', '.join(miss)}." if miss else ".")
+               if not unmet else f"Runs with unmet demand on the plant beyond the trace-miss steps: {', '.join(unmet)}.",
+               ""]
+        if failed:
+            md += ["Methods that failed: " + "; ".join(failed) + ".", ""]
         # the paper's own convex model (one quadratic per speed) on the paper's cycles, against the same DP
         progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: the paper's single-quadratic model")
         md += _paper_model_section(vehicle, runs)

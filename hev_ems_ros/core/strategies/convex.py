@@ -205,6 +205,25 @@ def _pieces_min(pieces: np.ndarray, lo, hi):
     return np.min(max_of_pieces(pieces[:, :, None, :], t), axis=0)
 
 
+def clip_to_frozen_limits(data: StepData, model: ConvexModel) -> tuple[StepData, np.ndarray]:
+    """The step data with each traction demand cut to what the program can deliver: engine at full load
+    (where it drives) plus the machine up to its torque limit and the frozen battery's discharge limit
+    (on the model's pieces). Returns (data, the steps cut). A cut step is a trace miss of the frozen model:
+    the program gives the most it can there instead of being infeasible; the plant then flags what is
+    missing (``offline`` applies the trace-miss rule where the plant's own limits cannot meet it either)."""
+    ocv, r = model.ocv_v, model.r_ohm
+    i_hi = min(model.i_max_a, ocv / (2.0 * r))
+    p_hi = ocv * i_hi - r * i_hi * i_hi
+    te_bat = _torque_at_power(data.elec_pieces, np.full(data.dt_s.shape, p_hi - model.accessory_power_w), np.nan)
+    te_cap = np.maximum(np.minimum(data.machine_torque_max_nm, te_bat), 0.0)
+    cap = data.k_em * te_cap + np.where(data.drives, data.engine_torque_max_nm, 0.0)
+    t = data.shaft_torque_nm
+    cut = (t > 0.0) & (t - cap > 1e-9 * np.maximum(1.0, np.abs(t)))
+    if not cut.any():
+        return data, cut
+    return replace(data, shaft_torque_nm=np.where(cut, cap * (1.0 - 1e-12), t)), cut
+
+
 def _where(data: StepData, k: int) -> str:
     return f"step {k} (t = {data.time_s[k]:g} s)"
 
@@ -546,7 +565,7 @@ def solve_convex(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_on=
     target = soe0 if soe_target is None else soe_target
     on, soe0, target = _validate(vehicle, demand, soe0, engine_on, target)
     soe_limits = tuple(float(v) for v in vehicle.battery.soe_limits)
-    data = step_data(vehicle, demand, on, model)
+    data, cut = clip_to_frozen_limits(step_data(vehicle, demand, on, model), model)
     run = _solve_pass(data, model, soe0, target, soe_limits, brake_reward, solver_options)
     passes = [run]
     window, n_first, n_tight, violated = "frozen", 0, 0, np.zeros(data.dt_s.shape, bool)
@@ -599,6 +618,7 @@ def solve_convex(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_on=
         "plant_window_violations_first_pass": n_first,
         "plant_window_tightened_steps": n_tight,
         "plant_battery_limit_steps": int(np.count_nonzero(violated)),
+        "demand_cut_steps": int(np.count_nonzero(cut)),
         "iterations": sum(int(p.problem.solver_stats.num_iters or 0) for p in passes),
         "objective_fuel_g": fuel_g,
         "objective_fuel_l_per_100km": (fuel_g / vehicle.engine.fuel_density_g_per_l / (demand.distance_m / 1000.0)

@@ -15,6 +15,15 @@ battery's ``soe_limits`` at every step, and the final SoE >= the initial SoE.
     T_e = 0 when it lies inside. Slipping clutch below idle speed as in the plant.
   Engine on without driving (standstill, neutral, gear error) costs fuel and gives nothing: with
   on/off allowed it is dominated by "off" and left out; engine always on, it is the only choice.
+* Battery-limited extremes (SoE-dependent, :func:`battery_extremes`): at every SoE node the kernel also
+  tries the controls at which the battery's own power limits bind, as the plant would saturate: in a
+  braking step the most regeneration the battery accepts at that SoE (P_batt = P_lo(SoE), the rest on
+  the friction brake); in a hybrid step the most electric traction it can give (P_batt = P_hi(SoE),
+  the engine the rest) and the most charge it accepts (P_batt = P_lo(SoE)). The machine torque is the
+  inverse of the machine map at that power (Illinois within the map's own nodes, where P_e(T_e) is
+  smooth; the plant's torque rule ``plant._solve_torque``: P_batt stays on the feasible side), its fuel
+  the fuel map at the resulting engine torque. Without them a fixed grid falls to the next level below
+  the limit and brakes the rest away (issue 9: up to 1.7 % of the fuel on a small pack).
 * Cost per step: fuel g = m_f dt. Battery: P_batt = P_e + P_aux, i from Eq. 7, the power bounds of
   ``plant.ScalarPack.power_bounds`` (terminal voltage and SoE window, the same rule as
   ``plant.battery_current_bounds_a``), SoE' = SoE - OCV i dt / E_max, all computed with the same
@@ -52,7 +61,8 @@ from ..cycles import Demand
 from ..errors import InfeasibleError, UserError
 from ..evaluate import evaluate
 from ..plant import Controls, torque_tolerance_nm
-from ..vehicle.maps import interp_scalar
+from ..trace_miss import TraceMiss, find_trace_miss, unmet_beyond
+from ..vehicle.maps import _locate, interp_scalar
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
 
@@ -62,6 +72,8 @@ except ImportError:  # pragma: no cover - numba is a dependency
     numba = None
 
 DEFAULT_N_SOE = 2000
+SOE_NODE_ENERGY_J = 700.0  # the default grid is at least this fine in battery energy (large packs)
+MAX_DEFAULT_N_SOE = 12000
 DEFAULT_N_TORQUE = 11
 DEFAULT_N_BRAKE = 3
 SOE_EPS = 1e-12  # the plant's rounding allowance at the SoE window's edge (plant.ScalarPack.step)
@@ -85,6 +97,7 @@ class ControlTable:
     brake_torque_nm: np.ndarray  # (N, U)
     fuel_g: np.ndarray  # (N, U) fuel over the step (m_f dt)
     battery_power_w: np.ndarray  # (N, U) P_e + P_aux
+    extremes: BatteryExtremes | None = None  # the SoE-dependent battery-limited candidates
 
     @property
     def counts(self) -> np.ndarray:
@@ -136,10 +149,100 @@ def _map_knots(vehicle: Vehicle, shaft_torque_nm: np.ndarray) -> np.ndarray:
     return np.concatenate([from_fuel, em_block], axis=1)
 
 
+
+@dataclass
+class BatteryExtremes:
+    """Per-step data for the battery-limited candidates (module docstring), as numba kernel arguments.
+
+    One monotone segment of machine torques per step: ``kind`` 1 = braking (T_e from full regeneration to
+    0, constant fuel ``fuel_const_g``, the rest on the friction brake), 2 = hybrid (engine on and driving,
+    T_e over the hybrid range, T_i = T_dem - k_em T_e), 0 = none. ``seg_t`` / ``seg_p``: the segment's ends
+    and the machine map's torque nodes inside it (sorted) with their P_batt; between two of them P_e(T_e) is
+    smooth. ``pos_*`` / ``neg_*``: the machine map at the step's speed (first stage of the bilinear
+    interpolation, rows over the torque nodes), ``fuel_*`` the fuel map at the engine's speed.
+    """
+
+    kind: np.ndarray  # (N,) int64
+    seg_t: np.ndarray  # (N, M)
+    seg_p: np.ndarray  # (N, M)
+    seg_n: np.ndarray  # (N,) int64
+    fuel_const_g: np.ndarray  # (N,)
+    t_dem: np.ndarray
+    ti_max: np.ndarray
+    dt: np.ndarray
+    w_e: np.ndarray
+    pos_nodes: np.ndarray  # motoring |T| nodes, or the loss map's signed torque nodes (loss_mode)
+    pos_rows: np.ndarray  # (N, P)
+    neg_nodes: np.ndarray
+    neg_rows: np.ndarray  # (N, Q)
+    fuel_nodes: np.ndarray
+    fuel_rows: np.ndarray  # (N, F)
+    loss_mode: int
+    k_em: float
+    p_aux_w: float
+    eta_floor: float
+
+    def args(self) -> tuple:
+        return (self.kind, self.seg_t, self.seg_p, self.seg_n, self.fuel_const_g, self.t_dem, self.ti_max, self.dt,
+                self.w_e, self.pos_nodes, self.pos_rows, self.neg_nodes, self.neg_rows, self.fuel_nodes,
+                self.fuel_rows, np.int64(self.loss_mode), float(self.k_em), float(self.p_aux_w), float(self.eta_floor))
+
+
+def _grid_rows(grid, x: np.ndarray) -> np.ndarray:
+    """The grid's first interpolation stage at each x (speed clipped): rows z(x, y_j) over its y nodes,
+    operation for operation as ``Grid.__call__``, so that interpolating a row in y gives its values."""
+    i, fx = _locate(grid.x, np.asarray(x, dtype=float), extrapolate=False)
+    z = grid.z
+    return np.ascontiguousarray(z[i, :] + (z[i + 1, :] - z[i, :]) * fx[:, None])
+
+
+def battery_extremes(vehicle: Vehicle, t: np.ndarray, dt: np.ndarray, w_e: np.ndarray, w_eng: np.ndarray,
+                     ti_max: np.ndarray, brake_ok: np.ndarray, brake_lo: np.ndarray, brake_fuel_gps: np.ndarray,
+                     hyb_ok: np.ndarray, hyb_lo: np.ndarray, hyb_hi: np.ndarray) -> BatteryExtremes:
+    """The segments of :class:`BatteryExtremes` from the DP's own blocks (``candidate_controls``)."""
+    em, eng = vehicle.machine, vehicle.engine
+    n = t.size
+    if em.loss_map is not None:
+        pos_grid = neg_grid = em.loss_map
+        nodes = np.asarray(em.loss_map.y, dtype=float)
+        loss_mode, floor = 1, -np.inf
+    else:
+        assert em.eta_motoring is not None and em.eta_generating is not None  # (the loader gives both or a loss map)
+        pos_grid, neg_grid = em.eta_motoring, em.eta_generating
+        nodes = np.concatenate([np.asarray(pos_grid.y, float), -np.asarray(neg_grid.y, float)])
+        loss_mode = 0
+        floor = -np.inf if pos_grid.floor is None else float(pos_grid.floor)
+        if (neg_grid.floor if neg_grid.floor is not None else -np.inf) != floor:  # pragma: no cover
+            raise UserError("DP: the machine's motoring and generating maps have different efficiency floors")
+    kind = np.where(brake_ok, 1, np.where(hyb_ok, 2, 0)).astype(np.int64)
+    lo = np.where(kind == 1, brake_lo, hyb_lo)
+    hi = np.where(kind == 1, 0.0, hyb_hi)
+    inner = np.broadcast_to(nodes[None, :], (n, nodes.size))
+    cand = np.concatenate([lo[:, None], hi[:, None], np.where((inner > lo[:, None]) & (inner < hi[:, None]), inner,
+                                                               np.inf)], axis=1)
+    cand[kind == 0] = np.inf
+    cand = np.sort(cand, axis=1)
+    seg_n = np.isfinite(cand).sum(axis=1).astype(np.int64)
+    seg_t = np.where(np.isfinite(cand), cand, 0.0)
+    seg_p = np.where(np.isfinite(cand), em.electric_power_w(np.broadcast_to(w_e[:, None], cand.shape), seg_t)
+                     + vehicle.accessory_power_w, np.inf)
+    return BatteryExtremes(
+        kind=kind, seg_t=np.ascontiguousarray(seg_t), seg_p=np.ascontiguousarray(seg_p), seg_n=seg_n,
+        fuel_const_g=np.where(kind == 1, brake_fuel_gps * dt, 0.0), t_dem=t.astype(float), ti_max=ti_max.astype(float),
+        dt=dt.astype(float), w_e=w_e.astype(float), pos_nodes=np.asarray(pos_grid.y, float),
+        pos_rows=_grid_rows(pos_grid, w_e), neg_nodes=np.asarray(neg_grid.y, float), neg_rows=_grid_rows(neg_grid, w_e),
+        fuel_nodes=np.asarray(eng.fuel_map.y, float), fuel_rows=_grid_rows(eng.fuel_map, w_eng), loss_mode=loss_mode,
+        k_em=float(em.speed_ratio_to_engine), p_aux_w=float(vehicle.accessory_power_w), eta_floor=floor)
+
+
 def candidate_controls(vehicle: Vehicle, demand: Demand, engine_onoff: bool = True, n_torque: int = DEFAULT_N_TORQUE,
-                       n_brake: int = DEFAULT_N_BRAKE, map_knots: bool = True) -> ControlTable:
+                       n_brake: int = DEFAULT_N_BRAKE, map_knots: bool = True,
+                       extremes: bool = True, miss: TraceMiss | None = None) -> ControlTable:
     """The DP's control grid of every step (see the module docstring); raises InfeasibleError for a
-    step without any control that meets the demand within the torque limits."""
+    step without any control that meets the demand within the torque limits. ``extremes``: with the data
+    of the SoE-dependent battery-limited candidates (``ControlTable.extremes``). ``miss``: the trace-miss
+    steps (``trace_miss.find_trace_miss``, computed here when not given): there the only candidate is the
+    rule's (engine at full load, the machine at its limit or, with the extremes, at the battery's limit)."""
     if n_torque < 2 or n_brake < 1:
         raise UserError(f"DP torque grid: n_torque must be >= 2 and n_brake >= 1 (got {n_torque}, {n_brake})")
     eng, em = vehicle.engine, vehicle.machine
@@ -182,11 +285,19 @@ def candidate_controls(vehicle: Vehicle, demand: Demand, engine_onoff: bool = Tr
     b_hi = np.minimum(te_max, te_need)
     b_ok &= b_lo <= b_hi + tol / k_em
     b_hi = np.maximum(b_hi, b_lo)
+    if miss is None:
+        miss = find_trace_miss(vehicle, demand)
+    mm = miss.mask
+    b_ok = np.where(mm, drives, b_ok)  # trace-miss: engine at full load, machine at its limit (one point)
+    b_lo = np.where(mm, te_max, b_lo)
+    b_hi = np.where(mm, te_max, b_hi)
+    a_valid[mm & ~drives, 0] = True
     knots = _map_knots(vehicle, t) if map_knots else np.zeros((n, 0))
     b_te = np.concatenate([_linspace_rows(b_lo, b_hi, n_torque), np.zeros((n, 1)), knots], axis=1)
     b_valid = np.broadcast_to(b_ok[:, None], b_te.shape).copy()
     inside = (b_te > b_lo[:, None]) & (b_te < b_hi[:, None])  # extra points strictly inside the range
     b_valid[:, n_torque:] &= inside[:, n_torque:]  # (the engine-only point T_e = 0 among them)
+    b_valid[mm, 1:] = False
     b_te = np.where(b_valid, b_te, 0.0)
     b_ti = np.clip(t[:, None] - k_em * b_te, 0.0, ti_max[:, None])
     b_on = np.ones_like(b_te, dtype=bool)
@@ -206,6 +317,12 @@ def candidate_controls(vehicle: Vehicle, demand: Demand, engine_onoff: bool = Tr
             f"{t[k]:.2f} N m at {w[k]:.1f} rad/s, {why}engine + machine give at most {reach:.2f} N m "
             f"(engine {ti_max[k]:.2f}, machine {te_max[k]:.2f} x {k_em:g})")
     p_e = em.electric_power_w(np.broadcast_to(w_e[:, None], te.shape), te)
+    brake_ok = ~traction & (a_lo < 0.0)
+    fuel_brake = eng.fuel_rate_gps(w_eng, 0.0) if not engine_onoff else np.zeros(n)
+    ext = battery_extremes(vehicle, t, dt, w_e, w_eng, ti_max, brake_ok, a_lo, np.asarray(fuel_brake, float),
+                           b_ok, np.where(mm, 0.0, b_lo), b_hi)
+    if not extremes:  # only the trace-miss rule's battery limit (the plant's saturation there)
+        ext.kind[~mm] = 0
     return ControlTable(
         valid=valid,
         engine_on=np.concatenate([a_on, b_on], axis=1),
@@ -214,6 +331,7 @@ def candidate_controls(vehicle: Vehicle, demand: Demand, engine_onoff: bool = Tr
         brake_torque_nm=np.concatenate([a_brake, b_brake], axis=1),
         fuel_g=np.concatenate([a_fuel, b_fuel], axis=1) * dt[:, None],
         battery_power_w=p_e + vehicle.accessory_power_w,
+        extremes=ext,
     )
 
 
@@ -265,6 +383,165 @@ def _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max):
 
 
 @_njit(inline="always")
+def _lerp_axis(xs, ys, x, extrapolate):
+    """A Grid's second stage along y (``maps._locate``): clipped, or linear beyond the end cells."""
+    m = xs.size
+    if not extrapolate:
+        x = min(max(x, xs[0]), xs[m - 1])
+    i = np.searchsorted(xs, x, side="right") - 1
+    i = min(max(i, 0), m - 2)
+    f = (x - xs[i]) / (xs[i + 1] - xs[i])
+    return ys[i] + (ys[i + 1] - ys[i]) * f
+
+
+@_njit(inline="always")
+def _ext_power(ext, k, te):
+    """P_batt = P_e(T_e) + P_aux of step k (ElectricMachine.electric_power_w, operation for operation)."""
+    w_e = ext[8][k]
+    pm = te * w_e
+    if ext[15] == 1:
+        pe = 0.0 if te == 0.0 else pm + _lerp_axis(ext[9], ext[10][k], te, False)
+    elif pm > 0.0:
+        pe = pm / max(_lerp_axis(ext[9], ext[10][k], abs(te), False), ext[18])
+    elif pm < 0.0:
+        pe = pm * max(_lerp_axis(ext[11], ext[12][k], abs(te), False), ext[18])
+    else:
+        pe = 0.0
+    return pe + ext[17]
+
+
+@_njit(inline="always")
+def _ext_fuel(ext, k, te):
+    """Fuel over step k of the extreme at machine torque te (the fuel map at the engine's speed)."""
+    if ext[0][k] == 1:
+        return ext[4][k]
+    ti = min(max(ext[5][k] - ext[16] * te, 0.0), ext[6][k])
+    return max(_lerp_axis(ext[13], ext[14][k], ti, True), 0.0) * ext[7][k]
+
+
+@_njit(inline="always")
+def _ext_closed_form(ext, k, a, b, target):
+    """T_e in [a, b] with P_batt = target in closed form, where P_e is one smooth piece between a and b
+    (no map node inside: eta, or the loss, is linear in T there); NaN where it is not (0 or the eta
+    floor inside the bracket): the caller then iterates."""
+    w = ext[8][k]
+    pe = target - ext[17]
+    if w <= 0.0 or a < 0.0 < b:
+        return np.nan
+    if ext[15] == 1:  # loss map: P_e = T w + l0 + l1 T
+        la = _lerp_axis(ext[9], ext[10][k], a, False)
+        lb = _lerp_axis(ext[9], ext[10][k], b, False)
+        l1 = (lb - la) / (b - a)
+        l0 = la - l1 * a
+        return (pe - l0) / (w + l1)
+    floor = ext[18]
+    if a >= 0.0:  # motoring: P_e = T w / (c0 + c1 T)
+        ea = _lerp_axis(ext[9], ext[10][k], a, False)
+        eb = _lerp_axis(ext[9], ext[10][k], b, False)
+        if ea < floor or eb < floor or a == 0.0:
+            return np.nan
+        c1 = (eb - ea) / (b - a)
+        c0 = ea - c1 * a
+        den = w - pe * c1
+        return pe * c0 / den if den > 0.0 else np.nan
+    # generating, u = |T| in [-b, -a]: P_e = -u w (c0 + c1 u)
+    ua, ub = -b, -a
+    ea = _lerp_axis(ext[11], ext[12][k], ua, False)
+    eb = _lerp_axis(ext[11], ext[12][k], ub, False)
+    if ea < floor or eb < floor or ua == 0.0:
+        return np.nan
+    c1 = (eb - ea) / (ub - ua)
+    c0 = ea - c1 * ua
+    if c1 == 0.0:
+        return pe / (w * c0)
+    disc = (w * c0) * (w * c0) - 4.0 * w * c1 * pe
+    if disc < 0.0:
+        return np.nan
+    u = (-w * c0 + math.sqrt(disc)) / (2.0 * w * c1)
+    return -u
+
+
+@_njit(inline="always")
+def _ext_invert(ext, k, target, keep_below):
+    """(T_e, P_batt) on step k's segment with P_batt = target: P_batt <= target (``keep_below``) or >= it,
+    as ``plant._solve_torque``. Between the two map nodes around it P_e is one smooth piece: closed form
+    there, nudged by a few ulps onto the feasible side; Illinois where the closed form does not apply."""
+    n = ext[3][k]
+    ts = ext[1][k]
+    ps = ext[2][k]
+    j = np.searchsorted(ps[:n], target, side="right") - 1
+    j = min(max(j, 0), n - 2)
+    a, b = ts[j], ts[j + 1]
+    pa, pb = ps[j], ps[j + 1]
+    if pa >= target:
+        return a, pa
+    if pb <= target:
+        return b, pb
+    x = _ext_closed_form(ext, k, a, b, target)
+    if a <= x <= b:
+        px = _ext_power(ext, k, x)
+        step = 1e-13 * max(1.0, abs(x))
+        for _ in range(12):
+            if (px <= target) if keep_below else (px >= target):
+                if target - 1e-6 <= px <= target + 1e-6:
+                    return x, px
+                break
+            x = min(max(x - step if keep_below else x + step, a), b)
+            px = _ext_power(ext, k, x)
+            step *= 4.0
+        if keep_below and px <= target:
+            a, pa = x, px
+        elif not keep_below and px >= target:
+            b, pb = x, px
+    fa, fb = pa - target, pb - target
+    side = 0
+    for _ in range(100):
+        if b - a <= 1e-12 * max(1.0, abs(a)) or (keep_below and target - pa < 1e-6) or \
+                (not keep_below and pb - target < 1e-6):
+            break
+        x = a - fa * (b - a) / (fb - fa)
+        if not (a < x < b):
+            x = 0.5 * (a + b)
+        px = _ext_power(ext, k, x)
+        if px <= target:
+            a, pa, fa = x, px, px - target
+            if side == -1:
+                fb *= 0.5
+            side = -1
+        else:
+            b, pb, fb = x, px, px - target
+            if side == 1:
+                fa *= 0.5
+            side = 1
+    if keep_below:
+        return a, pa
+    return b, pb
+
+
+@_njit(inline="always")
+def _extremes(ext, k, p_lo, p_hi):
+    """The battery-limited candidates of step k at an SoE with power bounds (p_lo, p_hi):
+    (P_batt, fuel, T_e) of the discharge-side one (hybrid: most electric traction) and of the charge-side
+    one (most regeneration / charge the battery accepts); P_batt NaN where absent (the limit does not cut
+    the segment)."""
+    nan = np.nan
+    p1 = f1 = t1 = p2 = f2 = t2 = nan
+    kind = ext[0][k]
+    n = ext[3][k]
+    if kind == 0 or n < 2:
+        return p1, f1, t1, p2, f2, t2
+    ps = ext[2][k]
+    pmin, pmax = ps[0], ps[n - 1]
+    if kind == 2 and pmin <= p_hi < pmax:
+        t1, p1 = _ext_invert(ext, k, p_hi, True)
+        f1 = _ext_fuel(ext, k, t1)
+    if pmin < p_lo <= pmax:
+        t2, p2 = _ext_invert(ext, k, p_lo, False)
+        f2 = _ext_fuel(ext, k, t2)
+    return p1, f1, t1, p2, f2, t2
+
+
+@_njit(inline="always")
 def _ctg(j_next, m_next, b_next, jb_next, lo, ds, s):
     """Cost-to-go at SoE s: linear on the grid, between (b, J(b)) and node m below node m, inf below b."""
     if s < b_next - 1e-12:
@@ -288,8 +565,9 @@ def _ctg(j_next, m_next, b_next, jb_next, lo, ds, s):
 
 @_njit(inline="always")
 def _best_at(soe, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max,
-             j_next, m_next, b_next, jb_next, ds):
-    """(best cost, best control index, max next SoE over the feasible controls) at one SoE."""
+             j_next, m_next, b_next, jb_next, ds, ext, k):
+    """(best cost, best control index, max next SoE over the feasible controls, T_e and fuel of the best
+    when it is a battery-limited extreme) at one SoE. Extremes have the indices cnt and cnt + 1."""
     ocv = _interp(tab_soc, tab_ocv, soe)
     r_d = _interp(tab_soc, tab_rd, soe)
     r_c = _interp(tab_soc, tab_rc, soe)
@@ -307,12 +585,28 @@ def _best_at(soe, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min,
         if c < best:
             best = c
             arg = u
-    return best, arg, smax
+    p1, f1, t1, p2, f2, t2 = _extremes(ext, k, p_lo, p_hi)
+    te_x = np.nan
+    fuel_x = np.nan
+    for e in range(2):
+        p = p1 if e == 0 else p2
+        if not (p_lo <= p <= p_hi):  # (NaN: absent)
+            continue
+        s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+        smax = max(smax, s2)
+        f = f1 if e == 0 else f2
+        c = f + _ctg(j_next, m_next, b_next, jb_next, lo, ds, s2)
+        if c < best:
+            best = c
+            arg = cnt + e
+            te_x = t1 if e == 0 else t2
+            fuel_x = f
+    return best, arg, smax, te_x, fuel_x
 
 
 @_njit(parallel=True)
 def _backward_step(fuel, power, cnt, dt, grid_ocv, grid_rd, grid_rc, tab_soc, tab_ocv, tab_rd, tab_rc,
-                   v_min, v_max, lo, hi, e_max, j_next, m_next, b_next, jb_next, ds, j_out, smax_out):
+                   v_min, v_max, lo, hi, e_max, j_next, m_next, b_next, jb_next, ds, j_out, smax_out, ext, k):
     n = j_out.size
     for j in numba.prange(n):
         soe = lo + j * ds
@@ -339,45 +633,65 @@ def _backward_step(fuel, power, cnt, dt, grid_ocv, grid_rd, grid_rc, tab_soc, ta
                 continue
             c = fuel[u] + _ctg(j_next, m_next, b_next, jb_next, lo, ds, s2)
             best = min(best, c)
+        if ext[0][k] != 0:
+            p1, f1, _, p2, f2, _ = _extremes(ext, k, p_lo, p_hi)
+            for e in range(2):
+                p = p1 if e == 0 else p2
+                if not (p_lo <= p <= p_hi):
+                    continue
+                s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+                smax = max(smax, s2)
+                if s2 < b_next - 1e-12:
+                    continue
+                best = min(best, (f1 if e == 0 else f2) + _ctg(j_next, m_next, b_next, jb_next, lo, ds, s2))
         j_out[j] = best
         smax_out[j] = smax
 
 
 @_njit
 def _boundary(s_a, s_b, target, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
-              e_max, j_next, m_next, b_next, jb_next, ds):
+              e_max, j_next, m_next, b_next, jb_next, ds, ext, k):
     """Lowest SoE in [s_a, s_b] whose best reachable next SoE is >= target (bisection), and its cost."""
     for _ in range(200):
         mid = 0.5 * (s_a + s_b)
         if mid <= s_a or mid >= s_b:
             break
-        _, _, smax = _best_at(mid, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
-                              e_max, j_next, m_next, b_next, jb_next, ds)
+        smax = _best_at(mid, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
+                        e_max, j_next, m_next, b_next, jb_next, ds, ext, k)[2]
         if smax >= target:
             s_b = mid
         else:
             s_a = mid
-    cost, _, _ = _best_at(s_b, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
-                          e_max, j_next, m_next, b_next, jb_next, ds)
+    cost = _best_at(s_b, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
+                    e_max, j_next, m_next, b_next, jb_next, ds, ext, k)[0]
     return s_b, cost
 
 
 @_njit
 def _forward(soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max,
-             j_all, m_all, b_all, jb_all, ds, u_out, soe_out):
-    """From soe0, the control minimising fuel + cost-to-go at the actual SoE, step by step."""
+             j_all, m_all, b_all, jb_all, ds, u_out, soe_out, ext, te_out, fuel_out):
+    """From soe0, the control minimising fuel + cost-to-go at the actual SoE, step by step.
+    Extremes (u_out >= cnt): their machine torque and fuel in te_out / fuel_out."""
     soe = soe0
     n_steps = cnt.size
     for k in range(n_steps):
-        _, arg, _ = _best_at(soe, fuel[k], power[k], cnt[k], dt[k], tab_soc, tab_ocv, tab_rd, tab_rc, v_min,
-                             v_max, lo, hi, e_max, j_all[k + 1], m_all[k + 1], b_all[k + 1], jb_all[k + 1], ds)
+        _, arg, _, te_x, fuel_x = _best_at(soe, fuel[k], power[k], cnt[k], dt[k], tab_soc, tab_ocv, tab_rd, tab_rc,
+                                           v_min, v_max, lo, hi, e_max, j_all[k + 1], m_all[k + 1], b_all[k + 1],
+                                           jb_all[k + 1], ds, ext, k)
         if arg < 0:
             return k
         u_out[k] = arg
         ocv = _interp(tab_soc, tab_ocv, soe)
         r_d = _interp(tab_soc, tab_rd, soe)
         r_c = _interp(tab_soc, tab_rc, soe)
-        soe = _next_soe(ocv, r_d, r_c, soe, power[k, arg], dt[k], lo, hi, e_max)
+        if arg < cnt[k]:
+            p = power[k, arg]
+            fuel_out[k] = fuel[k, arg]
+        else:
+            p = _ext_power(ext, k, te_x)
+            te_out[k] = te_x
+            fuel_out[k] = fuel_x
+        soe = _next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
         soe_out[k] = soe
     return -1
 
@@ -400,6 +714,16 @@ def _progress_bar(progress, total: int):
 _COMPILED = False
 
 
+def _no_extremes(n: int) -> BatteryExtremes:
+    """Extremes data with none (``kind`` 0 everywhere), of the kernels' argument types."""
+    z1, z2 = np.zeros(n), np.zeros((n, 2))
+    nodes = np.array([0.0, 1.0])
+    return BatteryExtremes(kind=np.zeros(n, np.int64), seg_t=z2, seg_p=z2, seg_n=np.zeros(n, np.int64),
+                           fuel_const_g=z1, t_dem=z1, ti_max=z1, dt=z1, w_e=z1, pos_nodes=nodes, pos_rows=z2,
+                           neg_nodes=nodes, neg_rows=z2, fuel_nodes=nodes, fuel_rows=z2, loss_mode=0, k_em=1.0,
+                           p_aux_w=0.0, eta_floor=0.5)
+
+
 def _warm_up() -> float:
     """Compile (or load from the cache) the kernels on a 2-step toy problem; returns the seconds spent."""
     global _COMPILED
@@ -414,27 +738,42 @@ def _warm_up() -> float:
     dt = np.ones(1)
     jn = np.zeros(3)
     out, smax = np.zeros(3), np.zeros(3)
+    ext = _no_extremes(1).args()
     _backward_step(fuel[0], power[0], 1, f64(1.0), np.ones(3), np.ones(3), np.ones(3), tab, tab + 1, tab + 1,
                    tab + 1, f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), jn, 0, f64(0.0), f64(0.0), f64(0.5),
-                   out, smax)
+                   out, smax, ext, 0)
     _boundary(f64(0.0), f64(1.0), f64(0.5), fuel[0], power[0], 1, f64(1.0), tab, tab + 1, tab + 1, tab + 1,
-              f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), jn, 0, f64(0.0), f64(0.0), f64(0.5))
+              f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), jn, 0, f64(0.0), f64(0.0), f64(0.5), ext, 0)
     _forward(f64(0.5), fuel, power, cnt, dt, tab, tab + 1, tab + 1, tab + 1, f64(0.0), f64(10.0), f64(0.0), f64(1.0),
              f64(1.0), np.zeros((2, 3)), np.zeros(2, dtype=np.int64), np.zeros(2), np.zeros(2), f64(0.5),
-             np.zeros(1, dtype=np.int64), np.zeros(1))
+             np.zeros(1, dtype=np.int64), np.zeros(1), ext, np.zeros(1), np.zeros(1))
     _COMPILED = True
     return time.perf_counter() - t0
 
 
-def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: bool = True, n_soe: int = DEFAULT_N_SOE,
+def default_n_soe(vehicle: Vehicle) -> int:
+    """The default SoE grid: DEFAULT_N_SOE points, more for a large pack so that one node is at most
+    SOE_NODE_ENERGY_J of battery energy (capped at MAX_DEFAULT_N_SOE). With a fixed 2000 points a 4.8 kWh
+    pack's DP was 0.1 % above the map-exact ECMS on ARTEMIS urban (grid error), 0.06 % at 1 kJ per node,
+    0.014 % at 0.7 kJ."""
+    lo, hi = vehicle.battery.soe_limits
+    by_energy = math.ceil((hi - lo) * vehicle.battery.energy_j / SOE_NODE_ENERGY_J)
+    return int(min(max(DEFAULT_N_SOE, by_energy), MAX_DEFAULT_N_SOE))
+
+
+def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: bool = True, n_soe: int | None = None,
              n_torque: int = DEFAULT_N_TORQUE, n_brake: int = DEFAULT_N_BRAKE, map_knots: bool = True,
-             progress=None) -> StrategyResult:
+             progress=None, battery_extremes: bool = True) -> StrategyResult:
     """Minimum-fuel controls for ``demand`` with SoE_N >= SoE_0 (module docstring), re-simulated on the plant.
+
+    ``battery_extremes=False`` leaves out the SoE-dependent battery-limited candidates (the DP before
+    issue 9; for comparisons only: it is not the plant's optimum where the battery limits bind).
 
     ``info``: grid sizes, ``dp_cost_g`` (the DP's own fuel estimate), ``fuel_g`` and ``soe_final`` (plant),
     ``backward_s`` / ``forward_s`` / ``compile_s``, ``final_soe_rule``, ``lowest_feasible_soe0``.
     Raises InfeasibleError (step, time and the binding limit) when no feasible path exists.
     """
+    n_soe = default_n_soe(vehicle) if n_soe is None else n_soe
     if n_soe < 3:
         raise UserError(f"DP: n_soe must be >= 3 (got {n_soe})")
     bat = vehicle.battery
@@ -450,8 +789,10 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
                                       compile_s)
     t_start = time.process_time()
     w_start = time.perf_counter()  # cpu_s is wall time of the solve (the paper's "CPU s"); cpu_process_s in info
-    table = candidate_controls(vehicle, demand, engine_onoff, n_torque, n_brake, map_knots)
+    miss = find_trace_miss(vehicle, demand, soe0)
+    table = candidate_controls(vehicle, demand, engine_onoff, n_torque, n_brake, map_knots, battery_extremes, miss)
     fuel, power, cnt = table.compact()
+    ext = (table.extremes or _no_extremes(cnt.size)).args()
     dt = np.ascontiguousarray(demand.dt_s, dtype=float)
     if start is not None and dt.size:  # engine always on: one start, at step 0 (PLANT.md, Engine starts)
         _add_first_start(vehicle, demand, table, fuel, power, start, float(dt[0]))
@@ -480,7 +821,7 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
     for k in range(n_steps - 1, -1, -1):
         jn, mn, bn, jbn = j_all[k + 1], int(m_all[k + 1]), float(b_all[k + 1]), float(jb_all[k + 1])
         _backward_step(fuel[k], power[k], int(cnt[k]), float(dt[k]), grid_ocv, grid_rd, grid_rc, *battery_args,
-                       jn, mn, bn, jbn, ds, j_all[k], smax)
+                       jn, mn, bn, jbn, ds, j_all[k], smax, ext, k)
         ok = smax >= bn - SOE_EPS
         if not ok.any():
             raise _no_path_error(vehicle, demand, table, k, bn, soe0, lo, hi)
@@ -489,7 +830,7 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
             b_k, jb_k = lo, float(j_all[k, 0])
         else:
             b_k, jb_k = _boundary(float(grid[first - 1]), float(grid[first]), bn - SOE_EPS, fuel[k], power[k],
-                                  int(cnt[k]), float(dt[k]), *battery_args, jn, mn, bn, jbn, ds)
+                                  int(cnt[k]), float(dt[k]), *battery_args, jn, mn, bn, jbn, ds, ext, k)
         m_all[k] = first
         b_all[k] = b_k
         jb_all[k] = jb_k
@@ -508,21 +849,23 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
             f"within the battery's limits)")
     u_idx = np.zeros(n_steps, dtype=np.int64)
     soe_dp = np.zeros(n_steps)
-    bad = _forward(float(soe0), fuel, power, cnt, dt, *battery_args, j_all, m_all, b_all, jb_all, ds, u_idx, soe_dp)
+    te_x, fuel_x = np.full(n_steps, np.nan), np.zeros(n_steps)
+    bad = _forward(float(soe0), fuel, power, cnt, dt, *battery_args, j_all, m_all, b_all, jb_all, ds, u_idx, soe_dp,
+                   ext, te_x, fuel_x)
     if bad >= 0:  # pragma: no cover - the boundary line guarantees a feasible control
         raise InfeasibleError(f"DP forward pass: no feasible control at step {bad} "
                               f"(t = {float(demand.time_s[bad]):g} s)")
-    steps = np.arange(n_steps)
-    controls = table.pick(steps, u_idx)
-    dp_cost_g = float(np.sum(fuel[steps, u_idx]))
+    controls, n_extreme = _controls_with_extremes(table, u_idx, cnt, te_x, demand, engine_onoff)
+    dp_cost_g = float(np.sum(fuel_x))
     forward_s = time.perf_counter() - w_fwd
     cpu_s = time.perf_counter() - w_start
     cpu_process_s = time.process_time() - t_start
 
-    info = plant_checked_info(vehicle, demand, controls, soe0, soe_dp)
+    info = plant_checked_info(vehicle, demand, controls, soe0, soe_dp, miss)
     info.update({
         "n_soe": int(n_soe), "n_torque": int(n_torque), "n_brake": int(n_brake), "map_knots": bool(map_knots),
         "controls_per_step_max": int(cnt.max()), "controls_per_step_mean": float(cnt.mean()),
+        "battery_extremes": bool(battery_extremes), "battery_limited_steps": n_extreme,
         "dp_cost_g": dp_cost_g, "lowest_feasible_soe0": float(b_all[0]),
         "backward_s": backward_s, "forward_s": forward_s, "compile_s": compile_s, "cpu_process_s": cpu_process_s,
         "final_soe_rule": FINAL_SOE_RULE,
@@ -530,19 +873,22 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
     return StrategyResult(method="dp", controls=controls, cpu_s=cpu_s, engine_onoff=engine_onoff, info=info)
 
 
-def plant_checked_info(vehicle: Vehicle, demand, controls: Controls, soe0: float, soe_dp: np.ndarray) -> dict:
+def plant_checked_info(vehicle: Vehicle, demand, controls: Controls, soe0: float, soe_dp: np.ndarray,
+                       miss: TraceMiss) -> dict:
     """The DP's controls on the plant (every DP variant): InfeasibleError where the plant cannot meet the
-    demand, else the plant's figures for ``info`` and how far the DP's own SoE is from the plant's."""
+    demand beyond the trace-miss steps ``miss``, else the plant's figures for ``info`` and how far the DP's
+    own SoE is from the plant's."""
     score, result = evaluate(vehicle, demand, controls, soe0)
-    if score.unmet_steps:
-        k = int(np.argmax(~result.demand_met))
+    if unmet_beyond(result.demand_met, miss):
+        k = int(np.argmax(~result.demand_met & ~miss.mask))
         raise InfeasibleError(f"DP: the plant could not meet the demand at step {k} "
                               f"(t = {float(demand.time_s[k]):g} s), unmet {result.unmet_torque_nm[k]:.3g} N m")
     n_steps = result.soe.size
     return {"fuel_g": score.fuel_g, "fuel_l_per_100km": score.fuel_l_per_100km, "soe_final": score.soe_final,
             "soe_min": score.soe_min, "soe_max": score.soe_max,
             "dp_plant_soe_mismatch": float(np.max(np.abs(result.soe - soe_dp))) if n_steps else 0.0,
-            "plant_flags_any": int(np.bitwise_or.reduce(result.flags)) if n_steps else 0}
+            "plant_flags_any": int(np.bitwise_or.reduce(result.flags)) if n_steps else 0,
+            **miss.summary()}
 
 
 def _add_first_start(vehicle: Vehicle, demand, table: ControlTable, fuel: np.ndarray, power: np.ndarray, start,
@@ -556,6 +902,28 @@ def _add_first_start(vehicle: Vehicle, demand, table: ControlTable, fuel: np.nda
     p_e = em.electric_power_w(np.full(te.shape, w_e), te)
     power[0] = np.where(valid, p_e + (vehicle.accessory_power_w + start.electric_energy_j / dt0), 0.0)
     fuel[0] = np.where(valid, fuel[0] + start.fuel_g, np.inf)
+
+
+def _controls_with_extremes(table: ControlTable, u_idx: np.ndarray, cnt: np.ndarray, te_x: np.ndarray, demand,
+                            engine_onoff: bool) -> tuple[Controls, int]:
+    """The forward pass's controls: table candidates, and the battery-limited extremes (index >= cnt) from
+    their machine torque (braking: the rest on the friction brake; hybrid: the engine the rest)."""
+    steps = np.arange(u_idx.size)
+    extreme = u_idx >= cnt
+    controls = table.pick(steps, np.minimum(u_idx, cnt - 1))
+    if not extreme.any():
+        return controls, 0
+    ext = table.extremes
+    assert ext is not None  # (an extreme index exists only with the extremes data)
+    k = steps[extreme]
+    te = te_x[k]
+    t = ext.t_dem[k]
+    hybrid = ext.kind[k] == 2
+    controls.motor_torque_nm[k] = te
+    controls.engine_on[k] = np.where(hybrid, True, not engine_onoff)
+    controls.engine_torque_nm[k] = np.where(hybrid, np.clip(t - ext.k_em * te, 0.0, ext.ti_max[k]), 0.0)
+    controls.brake_torque_nm[k] = np.where(hybrid, 0.0, np.minimum(t - ext.k_em * te, 0.0))
+    return controls, int(k.size)
 
 
 def _first_node_at_or_above(s: float, lo: float, ds: float, n: int) -> int:

@@ -1,0 +1,263 @@
+"""Map-exact ECMS (method ``ecms``): the Hamiltonian minimised on the ORIGINAL maps, an independent bound.
+
+Per step k, with the equivalence factor s, the control minimises
+
+    H = P_fuel + s OCV(SoE) i(P_batt)     (default, ``battery_losses=True``)
+    H = P_fuel + s P_batt                 (``battery_losses=False``: the paper's Eq. 27, lossless)
+
+on the original maps (no convex fit). The default prices the chemical power OCV i (Eq. 7 at the step's
+actual SoE, the plant's battery) rather than the terminal power: a constant s then means a constant
+price of the SoE itself, which is what the DP's cost-to-go is. Measured gap to the DP (corrected, on/off):
+lossless 0.15 .. 1.1 % (most on the Insight's 0.46 ohm pack, ARTEMIS motorway), with losses within
++-0.01 % on NEDC, US06 and ARTEMIS motorway for the default vehicle and the Insight, +0.13 % on the
+small-pack vehicle's US06 (tests/data/vehicle_small_pack.yaml) - a bound worth the name.
+
+numerically over a dense control set: the DP's candidate grid (``dp.candidate_controls``: engine off /
+on, the pure-electric and engine-only points, the maps' kinks) made dense (``n_torque`` hybrid points,
+``n_brake`` regeneration levels) plus the battery-limited extremes at the step's actual SoE (the most
+regeneration / electric traction / charge the battery accepts there, ``dp._extremes``). Candidates the
+battery cannot supply or absorb at that SoE are left out. The SoE is propagated with the plant's own
+battery rules (SoE-dependent OCV and R, Eq. 7 and 9), so the final SoE of the rule is the plant's.
+
+s is found by bisection so that SoE_N = SoE_0. With engine on/off SoE_N(s) jumps (paper Fig. 5): when
+the bracket collapses onto a jump, the paper's two-value switch (Eq. 34) is used: s1 before a switching
+step m, s2 from m on; SoE_N(m) is monotone in m (up to the SoE-dependence of the limits) and m is found
+by bisection over the steps, a plant-exact simulation per trial; the result is the last m whose SoE_N is
+still >= the target (like the DP's final-SoE rule: one step's decision can move SoE_N by more than the
+tolerance through the SoE-dependent limits downstream). A step no candidate can serve (beyond
+engine + machine + battery) takes the candidate that comes nearest (the plant then saturates it: the
+trace-miss rule of ``trace_miss.py``).
+
+The controls are scored on the plant like every other method. ECMS with a constant s is the optimum of
+the problem relaxed by the costate being constant (no SoE-window activity, no SoE dependence of the
+battery): the DP must never be above it by more than its grid error; it is also the best offline rule
+a user without the DP can run (milliseconds per evaluation).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..errors import InfeasibleError, UserError
+from ..plant import Controls
+from ..trace_miss import find_trace_miss
+from ..vehicle.model import Vehicle
+from . import dp
+from .base import StrategyResult
+
+DEFAULT_N_TORQUE = 101
+DEFAULT_N_BRAKE = 21
+S_MAX = 1000.0
+SOE_TOL = 1e-9
+S_REL_TOL = 1e-12
+
+
+@dp._njit(inline="always")
+def _chem(ocv, r_d, r_c, p):
+    """OCV i for battery power p (Eq. 7, the plant's root)."""
+    r = r_d if p > 0 else r_c
+    return ocv * 2.0 * p / (ocv + np.sqrt(max(ocv * ocv - 4.0 * r * p, 0.0)))
+
+
+@dp._njit
+def _ecms_run(s1, s2, m_switch, soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
+              e_max, lhv, losses, ext, u_out, te_out, fuel_out, soe_out):
+    """One forward run: s1 before step m_switch, s2 from it on. Returns the final SoE. ``losses``: the
+    battery term is s OCV i (chemical power, Eq. 7 at the actual SoE) instead of s P_batt."""
+    soe = soe0
+    n_steps = cnt.size
+    for k in range(n_steps):
+        s = s1 if k < m_switch else s2
+        ocv = dp._interp(tab_soc, tab_ocv, soe)
+        r_d = dp._interp(tab_soc, tab_rd, soe)
+        r_c = dp._interp(tab_soc, tab_rc, soe)
+        p_lo, p_hi = dp._bounds(ocv, r_d, r_c, soe, dt[k], v_min, v_max, lo, hi, e_max)
+        w = s * dt[k] / lhv  # g of fuel per W of battery power over the step
+        best = np.inf
+        arg = -1
+        near = np.inf  # fallback: the candidate nearest the battery window
+        arg_near = 0
+        for u in range(cnt[k]):
+            p = power[k, u]
+            if p > p_hi or p < p_lo:
+                d = p - p_hi if p > p_hi else p_lo - p
+                if d < near:
+                    near = d
+                    arg_near = u
+                continue
+            h = fuel[k, u] + w * (_chem(ocv, r_d, r_c, p) if losses else p)
+            if h < best:
+                best = h
+                arg = u
+        p1, f1, t1, p2, f2, t2 = dp._extremes(ext, k, p_lo, p_hi)
+        te_x = np.nan
+        f_x = 0.0
+        p_x = 0.0
+        for e in range(2):
+            p = p1 if e == 0 else p2
+            if not (p_lo <= p <= p_hi):
+                continue
+            f = f1 if e == 0 else f2
+            h = f + w * (_chem(ocv, r_d, r_c, p) if losses else p)
+            if h < best:
+                best = h
+                arg = cnt[k] + e
+                te_x = t1 if e == 0 else t2
+                f_x = f
+                p_x = p
+        if arg < 0:
+            arg = arg_near
+        u_out[k] = arg
+        if arg < cnt[k]:
+            p = min(max(power[k, arg], p_lo), p_hi)
+            fuel_out[k] = fuel[k, arg]
+        else:
+            p = p_x
+            te_out[k] = te_x
+            fuel_out[k] = f_x
+        soe = dp._next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
+        soe_out[k] = soe
+    return soe
+
+
+class _Rule:
+    """The candidate table and battery data of one solve; ``run(s1, s2, m)`` simulates the rule."""
+
+    def __init__(self, vehicle: Vehicle, demand, soe0: float, engine_onoff: bool, n_torque: int, n_brake: int,
+                 battery_losses: bool) -> None:
+        self.losses = bool(battery_losses)
+        miss = find_trace_miss(vehicle, demand, soe0)
+        self.table = dp.candidate_controls(vehicle, demand, engine_onoff, n_torque, n_brake, True, True, miss)
+        self.fuel, self.power, self.cnt = self.table.compact()
+        self.ext = self.table.extremes.args()
+        bat = vehicle.battery
+        soc_l, ocv_l, rd_l, rc_l = bat.scalar_tables()
+        lo, hi = (float(v) for v in bat.soe_limits)
+        self.battery = (*(np.asarray(v, dtype=float) for v in (soc_l, ocv_l, rd_l, rc_l)), float(bat.voltage_min_v),
+                        float(bat.voltage_max_v), lo, hi, float(bat.energy_j))
+        self.dt = np.ascontiguousarray(demand.dt_s, dtype=float)
+        self.lhv = float(vehicle.engine.fuel_lhv_j_per_g)
+        self.soe0 = float(soe0)
+        self.engine_onoff = engine_onoff
+        self.demand = demand
+        self.calls = 0
+
+    def run(self, s1: float, s2: float | None = None, m: int | None = None):
+        n = self.cnt.size
+        u, te, fuel, soe = np.zeros(n, np.int64), np.full(n, np.nan), np.zeros(n), np.zeros(n)
+        s2 = s1 if s2 is None else s2
+        m = n if m is None else m
+        self.calls += 1
+        final = _ecms_run(float(s1), float(s2), int(m), self.soe0, self.fuel, self.power, self.cnt, self.dt,
+                          *self.battery, self.lhv, self.losses, self.ext, u, te, fuel, soe)
+        return float(final), (u, te, fuel, soe)
+
+    def controls(self, out) -> Controls:
+        u, te, _, _ = out
+        return dp._controls_with_extremes(self.table, u, self.cnt, te, self.demand, self.engine_onoff)[0]
+
+
+def _bracket(rule: _Rule, target: float):
+    s_lo, s_hi = 1.0, 4.0
+    f_lo, f_hi = rule.run(s_lo)[0], rule.run(s_hi)[0]
+    while f_lo > target:
+        if s_lo == 0.0:
+            raise InfeasibleError(f"ECMS: the final SoE target {target:.6g} is below what even free battery energy "
+                                  f"reaches (SoE_N {f_lo:.6g} at s = 0)")
+        s_hi, f_hi = s_lo, f_lo
+        s_lo = s_lo / 4.0 if s_lo > 1e-3 else 0.0
+        f_lo = rule.run(s_lo)[0]
+    while f_hi < target:
+        if s_hi >= S_MAX:
+            raise InfeasibleError(f"ECMS: the final SoE target {target:.6g} is out of reach: SoE_N {f_hi:.6g} at "
+                                  f"s = {S_MAX:g} (the engine cannot charge the battery that much)")
+        s_lo, f_lo = s_hi, f_hi
+        s_hi = min(4.0 * s_hi, S_MAX)
+        f_hi = rule.run(s_hi)[0]
+    return s_lo, f_lo, s_hi, f_hi
+
+
+def solve_ecms(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = True,
+               n_torque: int = DEFAULT_N_TORQUE, n_brake: int = DEFAULT_N_BRAKE,
+               soe_target: float | None = None, battery_losses: bool = True) -> StrategyResult:
+    """Map-exact ECMS over the whole demand (module docstring); SoE_N meets ``soe_target`` (default soe0).
+
+    ``info``: ``equivalence_factor`` (s*, or the midpoint of s1, s2), ``s1``, ``s2``, ``switching_step``,
+    ``soe_final_rule`` (the rule's own, plant-exact forward SoE), ``iterations`` (forward runs),
+    ``n_torque`` / ``n_brake``, ``controls_per_step_max``, ``battery_limited_steps``.
+    """
+    lo, hi = vehicle.battery.soe_limits
+    target = float(soe0 if soe_target is None else soe_target)
+    for name, v in (("soe0", soe0), ("soe_target", target)):
+        if not lo <= v <= hi:
+            raise UserError(f"ECMS: {name} = {v} is outside the battery's soe_limits [{lo}, {hi}]")
+    dp._warm_up()
+    _warm_up()
+    t0 = time.perf_counter()
+    rule = _Rule(vehicle, demand, soe0, engine_onoff, n_torque, n_brake, battery_losses)
+    s_lo, f_lo, s_hi, f_hi = _bracket(rule, target)
+    s_star = s_lo if abs(f_lo - target) <= SOE_TOL else (s_hi if abs(f_hi - target) <= SOE_TOL else None)
+    while s_star is None:
+        mid = 0.5 * (s_lo + s_hi)
+        if not (s_lo < mid < s_hi) or s_hi - s_lo <= S_REL_TOL * s_hi:
+            break
+        f_mid = rule.run(mid)[0]
+        if abs(f_mid - target) <= SOE_TOL:
+            s_star = mid
+        elif f_mid < target:
+            s_lo, f_lo = mid, f_mid
+        else:
+            s_hi, f_hi = mid, f_mid
+    switching = None
+    if s_star is not None:
+        final, out = rule.run(s_star)
+        s1 = s2 = None
+    else:  # a jump: s1 = s_lo before step m, s2 = s_hi from m on (Eq. 34); SoE_N(m) falls from f_hi to f_lo
+        s1, s2 = s_lo, s_hi
+        a, b = 0, rule.cnt.size  # F(a) = SoE_N(s2 everywhere) >= target >= F(b)
+        while b - a > 1:
+            m = (a + b) // 2
+            if rule.run(s1, s2, m)[0] >= target:
+                a = m
+            else:
+                b = m
+        fb, out_b = rule.run(s1, s2, b)
+        if abs(fb - target) <= SOE_TOL:
+            switching, final, out = b, fb, out_b
+        else:  # the side that meets SoE_N >= target (one step's decision can move SoE_N a lot: SoE-dependent limits)
+            final, out = rule.run(s1, s2, a)
+            switching = a
+        s_star = 0.5 * (s1 + s2)
+    controls = rule.controls(out)
+    cpu = time.perf_counter() - t0
+    info = {
+        "equivalence_factor": float(s_star), "s1": s1, "s2": s2, "switching_step": switching,
+        "soe_final_rule": final, "soe_target": target, "iterations": rule.calls,
+        "n_torque": int(n_torque), "n_brake": int(n_brake), "controls_per_step_max": int(rule.cnt.max()) + 2,
+        "battery_limited_steps": int(np.count_nonzero(out[0] >= rule.cnt)),
+        "hamiltonian": ("H = P_fuel + s OCV i" if battery_losses else "H = P_fuel + s P_batt")
+        + " on the original maps (dense candidate set + battery-limited extremes)",
+    }
+    return StrategyResult(method="ecms", controls=controls, cpu_s=cpu, engine_onoff=engine_onoff, info=info)
+
+
+_COMPILED = False
+
+
+def _warm_up() -> float:
+    """Compile (or load from numba's cache) the forward kernel on a toy problem."""
+    global _COMPILED
+    if _COMPILED:
+        return 0.0
+    t0 = time.perf_counter()
+    tab = np.array([0.0, 1.0])
+    ext = dp._no_extremes(1).args()
+    _ecms_run(1.0, 1.0, 1, 0.5, np.zeros((1, 2)), np.zeros((1, 2)), np.array([1], np.int64), np.ones(1), tab, tab + 1,
+              tab + 1, tab + 1, 0.0, 10.0, 0.0, 1.0, 1.0, 42600.0, False, ext, np.zeros(1, np.int64), np.zeros(1),
+              np.zeros(1), np.zeros(1))
+    _COMPILED = True
+    return time.perf_counter() - t0
+
+
+__all__ = ["DEFAULT_N_BRAKE", "DEFAULT_N_TORQUE", "solve_ecms"]
