@@ -48,8 +48,9 @@ def _table(runs: dict[tuple[str, bool], OfflineRun], cycles, onoff: bool) -> lis
                 continue
             r = run.runs[m]
             gap = run.gap_to_dp_pct(m)
+            gap_s = '-' if m == 'dp' or gap is None else f'{gap:+.3f}'
             lines.append(f"| {c} | {LABELS[onoff][m]} | {r.strategy.cpu_s:.3f} | {r.score.fuel_l_per_100km:.3f} | "
-                         f"{r.score.fuel_corrected_l_per_100km:.3f} | {'-' if m == 'dp' or gap is None else f'{gap:+.3f}'} | "
+                         f"{r.score.fuel_corrected_l_per_100km:.3f} | {gap_s} | "
                          f"{r.score.soe_final:.4f} | {r.score.engine_starts} |")
     return lines
 
@@ -336,7 +337,8 @@ def _reproduce(out_dir: Path, vehicles, progress, cycles, grid) -> Path:
         md += [f"Every method met the demand on the plant at every step of all {2 * len(all_cycles)} runs"
                + (f", apart from the trace-miss steps (beyond engine + machine + battery; every method gives the "
                   f"most it can there): {', '.join(miss)}." if miss else ".")
-               if not unmet else f"Runs with unmet demand on the plant beyond the trace-miss steps: {', '.join(unmet)}.",
+               if not unmet else
+               f"Runs with unmet demand on the plant beyond the trace-miss steps: {', '.join(unmet)}.",
                ""]
         if failed:
             md += ["Methods that failed: " + "; ".join(failed) + ".", ""]
