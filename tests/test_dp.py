@@ -10,6 +10,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from dp_enumeration import plant_extremes
 
 from hev_ems_ros.core.cycles import Cycle, compute_demand, load_cycle
 from hev_ems_ros.core.errors import InfeasibleError
@@ -27,37 +28,6 @@ def demand_of(vehicle, speeds_kmh):
     kmh = np.asarray(speeds_kmh, dtype=float)
     cycle = Cycle("tiny", np.arange(kmh.size, dtype=float), kmh / 3.6, None, "test")
     return compute_demand(cycle, vehicle)
-
-
-def plant_extremes(vehicle, demand, table, k, soe, plant):
-    """The battery-limited controls of step k at this SoE, found with the PLANT's own torque rule
-    (``plant._solve_torque`` on the table's regeneration / hybrid torque range): most regeneration the
-    battery accepts (rest on the brake), most electric traction and most charge with the engine on."""
-    from hev_ems_ros.core.plant import _solve_torque
-
-    k_em = vehicle.machine.speed_ratio_to_engine
-    w_e = k_em * float(demand.shaft_speed_radps[k])
-    t = float(demand.shaft_torque_nm[k])
-    p_lo, p_hi = plant._pack.power_bounds(soe, float(demand.dt_s[k]))[:2]
-    pe, aux = vehicle.machine.electric_power_w_scalar, vehicle.accessory_power_w
-    valid = table.valid[k]
-    out = []
-    if w_e <= 0.0:
-        return out
-    if t < 0:
-        off = valid & (table.engine_torque_nm[k] == 0)
-        lo = float(table.motor_torque_nm[k][off].min())
-        on = bool(table.engine_on[k][off][0])
-        te = _solve_torque(pe, w_e, p_lo - aux, lo, 0.0, keep_below=False)
-        out.append((on, 0.0, te, min(t - k_em * te, 0.0)))
-        return out
-    hyb = valid & table.engine_on[k] & (table.engine_torque_nm[k] > 0)
-    if hyb.any():
-        lo, hi = float(table.motor_torque_nm[k][hyb].min()), float(table.motor_torque_nm[k][hyb].max())
-        for target, below in ((p_hi, True), (p_lo, False)):
-            te = _solve_torque(pe, w_e, target - aux, lo, hi, keep_below=below)
-            out.append((True, t - k_em * te, te, 0.0))
-    return out
 
 
 def brute_force(vehicle, demand, table, soe0, extremes=True):
@@ -117,8 +87,9 @@ def test_dp_matches_brute_force(vehicle, scale, speeds, soe0, onoff):
 
 
 def test_dp_without_extremes_matches_the_fixed_grid(vehicle):
-    # the DP before issue 9 (fixed regeneration levels only) is the optimum of that grid, and worse
-    veh = small_battery(vehicle, 300)
+    # the DP before issue 9 (fixed regeneration levels only) is the optimum of that grid, and worse (the
+    # paper's setting; tests/test_engine_start.py has the same with the start model and the engine states)
+    veh = small_battery(vehicle.without_start_cost(), 300)
     demand = demand_of(veh, [60, 55, 50, 52, 54, 56, 58])
     kw = {"n_torque": 4, "n_brake": 2, "map_knots": False}
     table = dp.candidate_controls(veh, demand, True, **kw)

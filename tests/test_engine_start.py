@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from dp_enumeration import plant_extremes
 
 from hev_ems_ros.core.cycles import Cycle, compute_demand
 from hev_ems_ros.core.errors import UserError
@@ -193,8 +194,9 @@ def _demand(vehicle, kmh):
     return compute_demand(Cycle("tiny", np.arange(kmh.size, dtype=float), kmh / 3.6, None, "test"), vehicle)
 
 
-def _enumerate(vehicle, demand, soe0, kw):
+def _enumerate(vehicle, demand, soe0, kw, extremes=True):
     """Minimum fuel (map + starts) over every sequence of the DP's engine-off and engine-on controls
+    (with ``extremes`` also the battery-limited ones at the SoE reached, found with the plant's torque rule)
     that is clean on the plant, keeps the min times (PLANT.md) and ends at SoE >= SoE_0."""
     from hev_ems_ros.core.strategies import dp
 
@@ -211,12 +213,16 @@ def _enumerate(vehicle, demand, soe0, kw):
             if soe >= soe0 and fuel < best[0] and min_time_violations(on, dt, st) == 0:
                 best[:] = [fuel, on]
             return
+        was_on = bool(seq[-1][0]) if seq else False
         for table, want_on in ((off_t, False), (on_t, True)):
-            for u in np.flatnonzero(table.valid[k] & (table.engine_on[k] == want_on)):
-                was_on = bool(seq[-1][0]) if seq else False
-                r = plant.step(demand, k, soe, want_on, float(table.engine_torque_nm[k, u]),
-                               float(table.motor_torque_nm[k, u]), float(table.brake_torque_nm[k, u]),
-                               engine_was_on=was_on)
+            cands = [(want_on, float(table.engine_torque_nm[k, u]), float(table.motor_torque_nm[k, u]),
+                      float(table.brake_torque_nm[k, u]))
+                     for u in np.flatnonzero(table.valid[k] & (table.engine_on[k] == want_on))]
+            if extremes:
+                extra = st.electric_energy_j / float(dt[k]) if want_on and not was_on else 0.0
+                cands += [c for c in plant_extremes(vehicle, demand, table, k, soe, plant, extra) if c[0] == want_on]
+            for u, c in enumerate(cands):
+                r = plant.step(demand, k, soe, *c, engine_was_on=was_on)
                 if r.flags == 0:
                     rec(k + 1, r.soe, fuel + r.fuel_rate_gps * float(dt[k]) + r.start_fuel_g, seq + [(want_on, u)])
 
@@ -230,15 +236,16 @@ def _enumerate(vehicle, demand, soe0, kw):
     (300, [60, 55, 50, 52, 54, 56, 58], 0.4, EngineStart(0.2, 600.0, 2.0, 3.0)),
     (200, [40, 36, 30, 26, 30, 36, 40], 0.45, EngineStart(0.1, 700.0, 2.0, 2.0)),
 ])
-def test_engine_state_dp_matches_enumeration(vehicle, scale, speeds, soe0, start):
+@pytest.mark.parametrize("extremes", [True, False])
+def test_engine_state_dp_matches_enumeration(vehicle, scale, speeds, soe0, start, extremes):
     from hev_ems_ros.core.strategies import dp
 
     veh = _small_battery(_with_start(vehicle, start), scale)
     demand = _demand(veh, speeds)
     kw = {"n_torque": 3, "n_brake": 1, "map_knots": False}
-    best, best_on = _enumerate(veh, demand, soe0, kw)
+    best, best_on = _enumerate(veh, demand, soe0, kw, extremes)
     assert np.isfinite(best)
-    res = dp.solve_dp(veh, demand, soe0=soe0, n_soe=2000, progress=False, **kw)
+    res = dp.solve_dp(veh, demand, soe0=soe0, n_soe=2000, progress=False, battery_extremes=extremes, **kw)
     score, _ = evaluate(veh, demand, res.controls, soe0)
     assert score.min_time_violations == 0 and score.feasible
     assert res.info["engine_states"] == dp_engine_states(start)
@@ -293,7 +300,8 @@ def test_no_start_cost_reproduces_the_paper_setting(vehicle, nedc):
     from hev_ems_ros.core.offline import solve_offline
 
     demand = compute_demand(nedc, vehicle)
-    run = solve_offline(vehicle.without_start_cost(), demand, progress=False)
+    # the DP at the grid of then (2000 SoE points; the default is now finer for a large pack, issue 9)
+    run = solve_offline(vehicle.without_start_cost(), demand, progress=False, dp_options={"n_soe": 2000})
     for method, (fuel, soe) in PAPER_NEDC_ONOFF.items():
         r = run.runs[method].summary()
         assert r["fuel_g"] == pytest.approx(fuel, rel=1e-6), method

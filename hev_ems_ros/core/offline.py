@@ -49,7 +49,10 @@ class MethodRun:
 
     @property
     def feasible(self) -> bool:
-        return (self.score.unmet_steps if self.unmet_steps is None else self.unmet_steps) == 0
+        """Every demand met beyond the trace-miss steps and no min on/off time breached (a method that
+        breaks the vehicle's constraints is not compared with the DP)."""
+        unmet = self.score.unmet_steps if self.unmet_steps is None else self.unmet_steps
+        return unmet == 0 and self.score.min_time_violations == 0
 
     def summary(self) -> dict[str, Any]:
         """The per-method JSON object of docs/DESIGN.md (solve / check ``results``)."""
@@ -59,7 +62,7 @@ class MethodRun:
             "fuel_g": s.fuel_g, "fuel_l_per_100km": s.fuel_l_per_100km,
             "fuel_corrected_g": s.fuel_corrected_g, "fuel_corrected_l_per_100km": s.fuel_corrected_l_per_100km,
             "soe_final": s.soe_final, "soe_min": s.soe_min, "soe_max": s.soe_max, "cpu_s": self.strategy.cpu_s,
-            "engine_on_fraction": s.engine_on_fraction, "feasible": unmet == 0 and s.min_time_violations == 0,
+            "engine_on_fraction": s.engine_on_fraction, "feasible": self.feasible,
             "unmet_steps": unmet, "unmet_steps_with_trace_miss": s.unmet_steps,
             "saturated_time_s": s.saturated_time_s, "engine_starts": s.engine_starts, "start_fuel_g": s.start_fuel_g,
             "min_time_violations": s.min_time_violations,

@@ -328,7 +328,8 @@ def _reproduce(out_dir: Path, vehicles, progress, cycles, grid) -> Path:
         md += ([f"Optimality warnings (a method below the DP by more than {OPTIMALITY_TOLERANCE_PCT} %, corrected): "
                 + "; ".join(warnings) + "."] if warnings else
                [f"No method beat the DP by more than {OPTIMALITY_TOLERANCE_PCT} % (corrected) in any run."]) + [""]
-        unmet = [f"{c}/{'on-off' if o else 'always-on'}/{m} ({r.unmet_steps} steps)"
+        unmet = [f"{c}/{'on-off' if o else 'always-on'}/{m} ({r.unmet_steps} unmet steps, "
+                 f"{r.score.min_time_violations} min-time breaches)"
                  for (c, o), run in runs.items() for m, r in run.runs.items() if not r.feasible]
         failed = [f"{c}/{'on-off' if o else 'always-on'}/{m}: {e}" for (c, o), run in runs.items()
                   for m, e in run.errors.items()]
@@ -338,7 +339,8 @@ def _reproduce(out_dir: Path, vehicles, progress, cycles, grid) -> Path:
                + (f", apart from the trace-miss steps (beyond engine + machine + battery; every method gives the "
                   f"most it can there): {', '.join(miss)}." if miss else ".")
                if not unmet else
-               f"Runs with unmet demand on the plant beyond the trace-miss steps: {', '.join(unmet)}.",
+               f"Runs with unmet demand on the plant beyond the trace-miss steps, or min on/off times breached: "
+               f"{', '.join(unmet)}.",
                ""]
         if failed:
             md += ["Methods that failed: " + "; ".join(failed) + ".", ""]

@@ -53,7 +53,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -786,7 +786,7 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
         from .dp_engine import solve_dp_engine_states
 
         return solve_dp_engine_states(vehicle, demand, soe0, n_soe, n_torque, n_brake, map_knots, progress,
-                                      compile_s)
+                                      compile_s, battery_extremes)
     t_start = time.process_time()
     w_start = time.perf_counter()  # cpu_s is wall time of the solve (the paper's "CPU s"); cpu_process_s in info
     miss = find_trace_miss(vehicle, demand, soe0)
@@ -796,6 +796,8 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
     dt = np.ascontiguousarray(demand.dt_s, dtype=float)
     if start is not None and dt.size:  # engine always on: one start, at step 0 (PLANT.md, Engine starts)
         _add_first_start(vehicle, demand, table, fuel, power, start, float(dt[0]))
+        if table.extremes is not None:  # (their battery power has no cranking power: none at the start step)
+            table.extremes.kind[0] = 0
     n_steps = cnt.size
     soc_l, ocv_l, rd_l, rc_l = bat.scalar_tables()
     tab_soc, tab_ocv, tab_rd, tab_rc = (np.asarray(v, dtype=float) for v in (soc_l, ocv_l, rd_l, rc_l))
@@ -855,7 +857,7 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
     if bad >= 0:  # pragma: no cover - the boundary line guarantees a feasible control
         raise InfeasibleError(f"DP forward pass: no feasible control at step {bad} "
                               f"(t = {float(demand.time_s[bad]):g} s)")
-    controls, n_extreme = _controls_with_extremes(table, u_idx, cnt, te_x, demand, engine_onoff)
+    controls, n_extreme = controls_from_indices(table, u_idx, cnt, te_x, engine_onoff)
     dp_cost_g = float(np.sum(fuel_x))
     forward_s = time.perf_counter() - w_fwd
     cpu_s = time.perf_counter() - w_start
@@ -904,26 +906,42 @@ def _add_first_start(vehicle: Vehicle, demand, table: ControlTable, fuel: np.nda
     fuel[0] = np.where(valid, fuel[0] + start.fuel_g, np.inf)
 
 
-def _controls_with_extremes(table: ControlTable, u_idx: np.ndarray, cnt: np.ndarray, te_x: np.ndarray, demand,
-                            engine_onoff: bool) -> tuple[Controls, int]:
-    """The forward pass's controls: table candidates, and the battery-limited extremes (index >= cnt) from
-    their machine torque (braking: the rest on the friction brake; hybrid: the engine the rest)."""
-    steps = np.arange(u_idx.size)
-    extreme = u_idx >= cnt
-    controls = table.pick(steps, np.minimum(u_idx, cnt - 1))
-    if not extreme.any():
-        return controls, 0
-    ext = table.extremes
-    assert ext is not None  # (an extreme index exists only with the extremes data)
-    k = steps[extreme]
+def apply_extremes(controls: Controls, ext: BatteryExtremes, extreme: np.ndarray, te_x: np.ndarray,
+                   engine_on: np.ndarray | bool) -> int:
+    """Put the forward pass's battery-limited extremes (steps ``extreme``) into ``controls`` from their machine
+    torque ``te_x``, in place: braking, the rest on the friction brake, the engine state ``engine_on`` (off,
+    or idling); hybrid, the engine on giving the rest. Returns the number of such steps."""
+    k = np.flatnonzero(extreme)
+    if not k.size:
+        return 0
     te = te_x[k]
     t = ext.t_dem[k]
     hybrid = ext.kind[k] == 2
     controls.motor_torque_nm[k] = te
-    controls.engine_on[k] = np.where(hybrid, True, not engine_onoff)
+    controls.engine_on[k] = np.where(hybrid, True, np.broadcast_to(engine_on, extreme.shape)[k])
     controls.engine_torque_nm[k] = np.where(hybrid, np.clip(t - ext.k_em * te, 0.0, ext.ti_max[k]), 0.0)
     controls.brake_torque_nm[k] = np.where(hybrid, 0.0, np.minimum(t - ext.k_em * te, 0.0))
-    return controls, int(k.size)
+    return int(k.size)
+
+
+def controls_from_indices(table: ControlTable, u_idx: np.ndarray, cnt: np.ndarray, te_x: np.ndarray,
+                          engine_onoff: bool) -> tuple[Controls, int]:
+    """The controls of compact indices ``u_idx`` of a compacted ``table`` (the forward pass's, or the ecms
+    method's): table candidates, and the battery-limited extremes (index >= cnt) from their machine torque
+    ``te_x``. Also returns the number of extreme steps."""
+    controls = table.pick(np.arange(u_idx.size), np.minimum(u_idx, cnt - 1))
+    if table.extremes is None:
+        return controls, 0
+    return controls, apply_extremes(controls, table.extremes, u_idx >= cnt, te_x, not engine_onoff)
+
+
+def with_extra_power(ext: BatteryExtremes, machine, extra_w: float) -> BatteryExtremes:
+    """The extremes of the same segments with ``extra_w`` more battery power at every point (an engine start's
+    cranking power: P_e + (P_aux + P_start), the plant's operation order)."""
+    aux = ext.p_aux_w + extra_w
+    inside = np.arange(ext.seg_t.shape[1])[None, :] < ext.seg_n[:, None]
+    p_e = machine.electric_power_w(np.broadcast_to(ext.w_e[:, None], ext.seg_t.shape), ext.seg_t)
+    return replace(ext, seg_p=np.ascontiguousarray(np.where(inside, p_e + aux, np.inf)), p_aux_w=aux)
 
 
 def _first_node_at_or_above(s: float, lo: float, ds: float, n: int) -> int:

@@ -25,11 +25,13 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from ..errors import InfeasibleError, UserError
 from ..plant import Controls
+from ..trace_miss import find_trace_miss
 from ..vehicle.maps import interp_scalar
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
@@ -38,14 +40,19 @@ from .dp import (
     SOE_EPS,
     _bounds,
     _ctg,
+    _ext_power,
+    _extremes,
     _first_node_at_or_above,
     _interp,
     _next_soe,
     _njit,
+    _no_extremes,
     _progress_bar,
+    apply_extremes,
     candidate_controls,
     numba,
     plant_checked_info,
+    with_extra_power,
 )
 
 MODE_OFF, MODE_ON, MODE_START = 0, 1, 2
@@ -69,12 +76,26 @@ def _compact(valid: np.ndarray, *arrays: np.ndarray, fill: tuple[float, ...]):
 # numba kernels
 
 
+@_njit(inline="always")
+def _offer(v, slot, e, fuel, s2, j_next, m_next, b_next, jb_next, lo, ds):
+    """v[slot] = min(v[slot], fuel + cost-to-go of engine state e at SoE s2)."""
+    if s2 < b_next[e] - 1e-12:
+        return
+    c = fuel + _ctg(j_next[e], m_next[e], b_next[e], jb_next[e], lo, ds, s2)
+    if c < v[slot]:
+        v[slot] = c
+
+
 @_njit(parallel=True)
 def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid_rd, grid_rc, v_min, v_max, lo, hi,
-                     e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, j_out, scratch):
+                     e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, j_out, scratch, x_off, x_on, x_start,
+                     k):
+    """One backward step over (SoE node, engine state). ``x_off`` / ``x_on`` / ``x_start``: the battery-limited
+    extremes (dp.BatteryExtremes) of the engine-off, engine-on and starting transitions."""
     n = j_out.shape[1]
     n_st = n_off + n_on
     t_on_lo = 1 if n_on > 1 else 0
+    any_x = x_off[0][k] != 0 or x_on[0][k] != 0
     for j in numba.prange(n):
         soe = lo + j * ds
         ocv = grid_ocv[j]
@@ -96,11 +117,7 @@ def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid
             if lo - 1e-12 <= s2 <= hi + 1e-12:
                 s2 = min(max(s2, lo), hi)
             for t in range(n_off):
-                if s2 < b_next[t] - 1e-12:
-                    continue
-                c = fo[u] + _ctg(j_next[t], m_next[t], b_next[t], jb_next[t], lo, ds, s2)
-                if c < v[t]:
-                    v[t] = c
+                _offer(v, t, t, fo[u], s2, j_next, m_next, b_next, jb_next, lo, ds)
         for u in range(cn):  # engine on: staying on, and starting (with the cranking power)
             p = pn[u]
             if not (p > p_hi or p < p_lo):
@@ -108,22 +125,33 @@ def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid
                 if lo - 1e-12 <= s2 <= hi + 1e-12:
                     s2 = min(max(s2, lo), hi)
                 for t in range(t_on_lo, n_on):
-                    e = n_off + t
-                    if s2 < b_next[e] - 1e-12:
-                        continue
-                    c = fn[u] + _ctg(j_next[e], m_next[e], b_next[e], jb_next[e], lo, ds, s2)
-                    if c < v[e]:
-                        v[e] = c
+                    _offer(v, n_off + t, n_off + t, fn[u], s2, j_next, m_next, b_next, jb_next, lo, ds)
             p = pns[u]
             if not (p > p_hi or p < p_lo):
                 s2 = soe - p * gain / (ocv + math.sqrt(max(ocv2 - (four_rd if p > 0 else four_rc) * p, 0.0)))
                 if lo - 1e-12 <= s2 <= hi + 1e-12:
                     s2 = min(max(s2, lo), hi)
-                if s2 >= b_next[n_off] - 1e-12:
-                    c = fn[u] + start_fuel + _ctg(j_next[n_off], m_next[n_off], b_next[n_off], jb_next[n_off], lo,
-                                                  ds, s2)
-                    if c < v[n_st]:
-                        v[n_st] = c
+                _offer(v, n_st, n_off, fn[u] + start_fuel, s2, j_next, m_next, b_next, jb_next, lo, ds)
+        if any_x:  # the battery-limited extremes at this SoE (dp._extremes), per transition kind
+            for kind in range(3):
+                x = x_off if kind == 0 else (x_on if kind == 1 else x_start)
+                if x[0][k] == 0:
+                    continue
+                p1, f1, _, p2, f2, _ = _extremes(x, k, p_lo, p_hi)
+                for q in range(2):
+                    p = p1 if q == 0 else p2
+                    if not (p_lo <= p <= p_hi):  # (NaN: absent)
+                        continue
+                    s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+                    f = f1 if q == 0 else f2
+                    if kind == 0:
+                        for t in range(n_off):
+                            _offer(v, t, t, f, s2, j_next, m_next, b_next, jb_next, lo, ds)
+                    elif kind == 1:
+                        for t in range(t_on_lo, n_on):
+                            _offer(v, n_off + t, n_off + t, f, s2, j_next, m_next, b_next, jb_next, lo, ds)
+                    else:
+                        _offer(v, n_st, n_off, f + start_fuel, s2, j_next, m_next, b_next, jb_next, lo, ds)
         for r in range(n_off):  # off_{r+1}: stay off, or start from off_{n_off}
             best = v[min(r + 1, n_off - 1)]
             if r == n_off - 1 and v[n_st] < best:
@@ -138,8 +166,10 @@ def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid
 
 @_njit
 def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max,
-                lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds):
-    """(best cost, control index, mode) from engine state ``e`` at SoE ``soe``; mode MODE_OFF / ON / START."""
+                lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on, x_start, k):
+    """(best cost, control index, mode, T_e, fuel) from engine state ``e`` at SoE ``soe``; mode MODE_OFF / ON /
+    START. A battery-limited extreme has the index cnt or cnt + 1 of its transition; its machine torque and
+    fuel (start fuel excluded) are returned, NaN otherwise."""
     ocv = _interp(tab_soc, tab_ocv, soe)
     r_d = _interp(tab_soc, tab_rd, soe)
     r_c = _interp(tab_soc, tab_rc, soe)
@@ -147,6 +177,8 @@ def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, ta
     best = np.inf
     arg = -1
     mode = -1
+    te_x = np.nan
+    fuel_x = np.nan
     if e < n_off:
         off_ok = True
         t_off = min(e + 1, n_off - 1)
@@ -173,7 +205,25 @@ def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, ta
                 best = c
                 arg = u
                 mode = 0
+        if x_off[0][k] != 0:
+            p1, f1, t1, p2, f2, t2 = _extremes(x_off, k, p_lo, p_hi)
+            for q in range(2):
+                p = p1 if q == 0 else p2
+                if not (p_lo <= p <= p_hi):
+                    continue
+                s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+                if s2 < b_next[t_off] - 1e-12:
+                    continue
+                f = f1 if q == 0 else f2
+                c = f + _ctg(j_next[t_off], m_next[t_off], b_next[t_off], jb_next[t_off], lo, ds, s2)
+                if c < best:
+                    best = c
+                    arg = co + q
+                    mode = 0
+                    te_x = t1 if q == 0 else t2
+                    fuel_x = f
     if on_ok:
+        sf = start_fuel if on_mode == 2 else 0.0
         for u in range(cn):
             p = pns[u] if on_mode == 2 else pn[u]
             if p > p_hi or p < p_lo:
@@ -181,43 +231,70 @@ def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, ta
             s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
             if s2 < b_next[t_on] - 1e-12:
                 continue
-            c = fn[u] + (start_fuel if on_mode == 2 else 0.0) + _ctg(j_next[t_on], m_next[t_on], b_next[t_on],
-                                                                     jb_next[t_on], lo, ds, s2)
+            c = fn[u] + sf + _ctg(j_next[t_on], m_next[t_on], b_next[t_on], jb_next[t_on], lo, ds, s2)
             if c < best:
                 best = c
                 arg = u
                 mode = on_mode
-    return best, arg, mode
+                te_x = np.nan
+                fuel_x = np.nan
+        x = x_start if on_mode == 2 else x_on
+        if x[0][k] != 0:
+            p1, f1, t1, p2, f2, t2 = _extremes(x, k, p_lo, p_hi)
+            for q in range(2):
+                p = p1 if q == 0 else p2
+                if not (p_lo <= p <= p_hi):
+                    continue
+                s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+                if s2 < b_next[t_on] - 1e-12:
+                    continue
+                f = f1 if q == 0 else f2
+                c = f + sf + _ctg(j_next[t_on], m_next[t_on], b_next[t_on], jb_next[t_on], lo, ds, s2)
+                if c < best:
+                    best = c
+                    arg = cn + q
+                    mode = on_mode
+                    te_x = t1 if q == 0 else t2
+                    fuel_x = f
+    return best, arg, mode, te_x, fuel_x
 
 
 @_njit
 def _boundary_state(s_a, s_b, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc,
-                    v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds):
+                    v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on,
+                    x_start, k):
     """Lowest SoE in [s_a, s_b] from which state ``e`` has a finite cost (bisection), and that cost."""
     for _ in range(200):
         mid = 0.5 * (s_a + s_b)
         if mid <= s_a or mid >= s_b:
             break
-        c, _, _ = _state_best(mid, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc,
-                              v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds)
+        c = _state_best(mid, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc,
+                        v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on,
+                        x_start, k)[0]
         if c < np.inf:
             s_b = mid
         else:
             s_a = mid
-    c, _, _ = _state_best(s_b, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc,
-                          v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds)
+    c = _state_best(s_b, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc,
+                    v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on,
+                    x_start, k)[0]
     return s_b, c
 
 
 @_njit
 def _forward_states(soe0, e0, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min,
-                    v_max, lo, hi, e_max, n_off, n_on, j_all, m_all, b_all, jb_all, ds, u_out, mode_out, soe_out):
+                    v_max, lo, hi, e_max, n_off, n_on, j_all, m_all, b_all, jb_all, ds, u_out, mode_out, soe_out,
+                    x_off, x_on, x_start, te_out, fuel_out):
+    """From (soe0, e0) the best transition at the actual SoE, step by step; extremes (u_out >= the count of
+    their transition's table) with their machine torque in te_out, every step's fuel (start fuel excluded)
+    in fuel_out."""
     soe = soe0
     e = e0
     for k in range(co.size):
-        _, arg, mode = _state_best(soe, e, fo[k], po[k], co[k], fn[k], pn[k], pns[k], cn[k], start_fuel, dt[k],
-                                   tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max, n_off, n_on,
-                                   j_all[k + 1], m_all[k + 1], b_all[k + 1], jb_all[k + 1], ds)
+        _, arg, mode, te_x, fuel_x = _state_best(soe, e, fo[k], po[k], co[k], fn[k], pn[k], pns[k], cn[k],
+                                                 start_fuel, dt[k], tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max,
+                                                 lo, hi, e_max, n_off, n_on, j_all[k + 1], m_all[k + 1],
+                                                 b_all[k + 1], jb_all[k + 1], ds, x_off, x_on, x_start, k)
         if arg < 0:
             return k
         u_out[k] = arg
@@ -225,14 +302,26 @@ def _forward_states(soe0, e0, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_s
         ocv = _interp(tab_soc, tab_ocv, soe)
         r_d = _interp(tab_soc, tab_rd, soe)
         r_c = _interp(tab_soc, tab_rc, soe)
-        if mode == 0:
+        x = x_off if mode == 0 else (x_on if mode == 1 else x_start)
+        cnt = co[k] if mode == 0 else cn[k]
+        if arg >= cnt:
+            p = _ext_power(x, k, te_x)
+            te_out[k] = te_x
+            fuel_out[k] = fuel_x
+        elif mode == 0:
             p = po[k, arg]
-            e = 0 if e >= n_off else min(e + 1, n_off - 1)
+            fuel_out[k] = fo[k, arg]
         elif mode == 1:
             p = pn[k, arg]
-            e = n_off + min(e - n_off + 1, n_on - 1)
+            fuel_out[k] = fn[k, arg]
         else:
             p = pns[k, arg]
+            fuel_out[k] = fn[k, arg]
+        if mode == 0:
+            e = 0 if e >= n_off else min(e + 1, n_off - 1)
+        elif mode == 1:
+            e = n_off + min(e - n_off + 1, n_on - 1)
+        else:
             e = n_off
         soe = _next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
         soe_out[k] = soe
@@ -251,22 +340,25 @@ def _warm_up_states() -> None:
     j = np.zeros((3, 2, 3))
     m = np.zeros((2, 2), dtype=np.int64)
     b = np.zeros((2, 2))
+    x = _no_extremes(1).args()
     _backward_states(one[0], one[0], 1, one[0], one[0], one[0], 1, f64(0.0), f64(1.0), np.ones(3), np.ones(3),
                      np.ones(3), f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), 1, 1, j[1], m[1], b[1], b[1],
-                     f64(0.5), np.zeros((2, 3)), np.zeros((3, 3)))
+                     f64(0.5), np.zeros((2, 3)), np.zeros((3, 3)), x, x, x, 0)
     _boundary_state(f64(0.0), f64(1.0), 0, one[0], one[0], 1, one[0], one[0], one[0], 1, f64(0.0), f64(1.0), tab,
                     tab + 1, tab + 1, tab + 1, f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), 1, 1, j[1], m[1],
-                    b[1], b[1], f64(0.5))
+                    b[1], b[1], f64(0.5), x, x, x, 0)
     _forward_states(f64(0.5), 0, one, one, cnt, one, one, one, cnt, f64(0.0), np.ones(1), tab, tab + 1, tab + 1,
                     tab + 1, f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), 1, 1, np.zeros((2, 2, 3)), m, b, b,
-                    f64(0.5), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros(1))
+                    f64(0.5), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros(1), x, x, x,
+                    np.zeros(1), np.zeros(1))
 
 
 _COMPILED = False
 
 
 def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_torque: int, n_brake: int,
-                           map_knots: bool, progress=None, compile_s: float = 0.0) -> StrategyResult:
+                           map_knots: bool, progress=None, compile_s: float = 0.0,
+                           battery_extremes: bool = True) -> StrategyResult:
     """``solve_dp`` with engine on/off and the vehicle's start model (module docstring)."""
     global _COMPILED
     start = vehicle.engine.start
@@ -284,8 +376,16 @@ def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_
         raise UserError("DP with a start model needs a uniform time step (the min on/off times are counted in steps)")
     t_start = time.process_time()
     w_start = time.perf_counter()
-    off_table = candidate_controls(vehicle, demand, True, n_torque, n_brake, map_knots)
-    on_table = candidate_controls(vehicle, demand, False, n_torque, n_brake, map_knots)
+    miss = find_trace_miss(vehicle, demand, soe0)
+    off_table = candidate_controls(vehicle, demand, True, n_torque, n_brake, map_knots, battery_extremes, miss)
+    on_table = candidate_controls(vehicle, demand, False, n_torque, n_brake, map_knots, battery_extremes, miss)
+    assert off_table.extremes is not None and on_table.extremes is not None
+    # the battery-limited extremes of each transition: engine off (braking only: the hybrid ones run the
+    # engine), engine on (braking with the engine idling, hybrid), and starting (the cranking power added)
+    x_off = replace(off_table.extremes, kind=np.where(off_table.extremes.kind == 1, 1, 0).astype(np.int64))
+    x_on = on_table.extremes
+    p_start_step = start.electric_energy_j / float(dt[0]) if dt.size else 0.0
+    x_start = with_extra_power(x_on, vehicle.machine, p_start_step)
     em = vehicle.machine
     w_e = em.speed_ratio_to_engine * np.asarray(demand.shaft_speed_radps, dtype=float)
     p_e_on = em.electric_power_w(np.broadcast_to(w_e[:, None], on_table.motor_torque_nm.shape),
@@ -325,13 +425,14 @@ def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_
     j_all[n_steps] = np.where(np.arange(n_soe) >= m_n, 0.0, np.inf)[None, :]
     jb_all[n_steps] = 0.0
     scratch = np.empty((n_soe, n_st + 1))
+    xargs = (x_off.args(), x_on.args(), x_start.args())
     bar = _progress_bar(progress, n_steps)
     for k in range(n_steps - 1, -1, -1):
         args_k = (fuel_off[k], power_off[k], int(cnt_off[k]), fuel_on[k], power_on[k], power_on_start[k],
                   int(cnt_on[k]), sf, float(dt[k]))
         nxt = (j_all[k + 1], m_all[k + 1], b_all[k + 1], jb_all[k + 1], ds)
         _backward_states(*args_k, grid_ocv, grid_rd, grid_rc, v_min, v_max, lo, hi, e_max, n_off, n_on, *nxt,
-                         j_all[k], scratch)
+                         j_all[k], scratch, *xargs, k)
         ok = np.isfinite(j_all[k])
         if not ok.any():
             raise InfeasibleError(f"DP: no feasible path at step {k} (t = {float(demand.time_s[k]):g} s) from any "
@@ -346,7 +447,7 @@ def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_
                 b_k, jb_k = lo, float(j_all[k, e, 0])
             else:
                 b_k, jb_k = _boundary_state(float(grid[first - 1]), float(grid[first]), e, *args_k, *battery_args,
-                                            n_off, n_on, *nxt)
+                                            n_off, n_on, *nxt, *xargs, k)
             m_all[k, e], b_all[k, e], jb_all[k, e] = first, b_k, jb_k
             j_all[k, e, :first] = np.inf
         if bar is not None:
@@ -363,29 +464,35 @@ def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_
     u_idx = np.zeros(n_steps, dtype=np.int64)
     modes = np.zeros(n_steps, dtype=np.int64)
     soe_dp = np.zeros(n_steps)
+    te_x, fuel_x = np.full(n_steps, np.nan), np.zeros(n_steps)
     bad = _forward_states(float(soe0), e0, fuel_off, power_off, cnt_off, fuel_on, power_on, power_on_start, cnt_on,
-                          sf, dt, *battery_args, n_off, n_on, j_all, m_all, b_all, jb_all, ds, u_idx, modes, soe_dp)
+                          sf, dt, *battery_args, n_off, n_on, j_all, m_all, b_all, jb_all, ds, u_idx, modes, soe_dp,
+                          *xargs, te_x, fuel_x)
     if bad >= 0:  # pragma: no cover - the boundary lines guarantee a feasible control
         raise InfeasibleError(f"DP forward pass: no feasible control at step {bad} "
                               f"(t = {float(demand.time_s[bad]):g} s)")
     steps = np.arange(n_steps)
     is_on = modes != MODE_OFF
-    col = np.where(is_on, order_on[steps, u_idx], order_off[steps, u_idx])
+    cnt_mode = np.where(is_on, cnt_on, cnt_off)
+    extreme = u_idx >= cnt_mode
+    u_tab = np.minimum(u_idx, np.maximum(cnt_mode - 1, 0))
+    col = np.where(is_on, order_on[steps, u_tab], order_off[steps, u_tab])
 
     def pick(name: str) -> np.ndarray:
         return np.where(is_on, getattr(on_table, name)[steps, col], getattr(off_table, name)[steps, col])
 
     controls = Controls.from_arrays(is_on, pick("engine_torque_nm"), pick("motor_torque_nm"), pick("brake_torque_nm"))
-    fuel_pick = np.where(is_on, fuel_on[steps, u_idx], fuel_off[steps, u_idx])
-    dp_cost_g = float(np.sum(fuel_pick) + sf * np.count_nonzero(modes == MODE_START))
+    n_extreme = apply_extremes(controls, on_table.extremes, extreme, te_x, is_on)
+    dp_cost_g = float(np.sum(fuel_x) + sf * np.count_nonzero(modes == MODE_START))
     forward_s = time.perf_counter() - w_fwd
     cpu_s = time.perf_counter() - w_start
     cpu_process_s = time.process_time() - t_start
 
-    info = plant_checked_info(vehicle, demand, controls, soe0, soe_dp)
+    info = plant_checked_info(vehicle, demand, controls, soe0, soe_dp, miss)
     cnt_all = cnt_off + cnt_on
     info.update({
         "n_soe": int(n_soe), "n_torque": int(n_torque), "n_brake": int(n_brake), "map_knots": bool(map_knots),
+        "battery_extremes": bool(battery_extremes), "battery_limited_steps": n_extreme,
         "controls_per_step_max": int(cnt_all.max()), "controls_per_step_mean": float(cnt_all.mean()),
         "engine_states": int(n_st), "min_on_steps": int(n_on), "min_off_steps": int(n_off),
         "start_model": start.as_dict(), "dp_starts": int(np.count_nonzero(modes == MODE_START)),

@@ -155,7 +155,7 @@ class _Rule:
 
     def controls(self, out) -> Controls:
         u, te, _, _ = out
-        return dp._controls_with_extremes(self.table, u, self.cnt, te, self.demand, self.engine_onoff)[0]
+        return dp.controls_from_indices(self.table, u, self.cnt, te, self.engine_onoff)[0]
 
 
 def _bracket(rule: _Rule, target: float):
