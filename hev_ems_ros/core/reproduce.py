@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .cycles import bundled_cycle_names, compute_demand, load_cycle
+from .errors import UserError
 from .offline import OPTIMALITY_TOLERANCE_PCT, OfflineRun, solve_offline
 from .vehicle import load_vehicle
 
@@ -88,6 +89,8 @@ def _fig5(run: OfflineRun, path: Path, title: str) -> None:
 
     from .strategies.pmp import final_soe_vs_s
 
+    if run.s_ref is None:
+        raise UserError(f"{title}: no PMP equivalence factor (the PMP failed: {run.errors.get('pmp')})")
     s_values = np.linspace(0.85 * run.s_ref, 1.15 * run.s_ref, 400)
     fig, ax = plt.subplots(figsize=(7, 4))
     for onoff, label in ((True, "engine on/off"), (False, "engine always on")):

@@ -130,6 +130,7 @@ class _Rule:
         miss = find_trace_miss(vehicle, demand, soe0)
         self.table = dp.candidate_controls(vehicle, demand, engine_onoff, n_torque, n_brake, True, True, miss)
         self.fuel, self.power, self.cnt = self.table.compact()
+        assert self.table.extremes is not None  # (candidate_controls always gives them)
         self.ext = self.table.extremes.args()
         bat = vehicle.battery
         soc_l, ocv_l, rd_l, rc_l = bat.scalar_tables()
