@@ -15,6 +15,12 @@ the discrete engine state):
 * Controls: engine off: the electric block of ``dp.candidate_controls``. Engine on: its hybrid block
   and, new here, the electric block with the engine on and idling (T_i = 0, idle or m_f(w, 0) fuel):
   with min times an engine may have to keep running through a stop or a braking phase.
+* Battery-limited extremes (dp.py's docstring) per transition and SoE node, as in ``dp.py``: engine off,
+  the most regeneration the battery accepts (the rest on the friction brake); engine on, the same with
+  the engine idling, and in traction the most electric traction / the most charge the battery takes with
+  the engine giving the rest; starting, those of "engine on" with the start's cranking power added to the
+  battery power (``dp.with_extra_power``). Trace-miss steps (``trace_miss.py``) have the rule's one
+  candidate, as in ``dp.py``.
 * Backward step per SoE node: the next SoE of each control is computed once and the cost-to-go of
   every next engine state interpolated at it; each state takes the best of its allowed transitions.
   Every engine state has its own boundary line (lowest SoE from which the final constraint can be
