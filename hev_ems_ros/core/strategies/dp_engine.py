@@ -170,6 +170,30 @@ def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid
             j_out[n_off + r, j] = best
 
 
+@_njit(inline="always")
+def _best_extreme(x, k, soe, ocv, r_d, r_c, p_lo, p_hi, dt, lo, hi, e_max, j_next, m_next, b_next, jb_next, ds, e,
+                  add_fuel):
+    """(cost, which (0 discharge side, 1 charge side), T_e, fuel) of the better battery-limited extreme of
+    ``x`` at step k into engine state e (``add_fuel``: a start's fuel, on top of the extreme's own); cost
+    +inf when there is none."""
+    best, which, te_x, fuel_x = np.inf, -1, np.nan, np.nan
+    if x[0][k] == 0:
+        return best, which, te_x, fuel_x
+    p1, f1, t1, p2, f2, t2 = _extremes(x, k, p_lo, p_hi)
+    for q in range(2):
+        p = p1 if q == 0 else p2
+        if not (p_lo <= p <= p_hi):  # (NaN: absent)
+            continue
+        s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+        if s2 < b_next[e] - 1e-12:
+            continue
+        f = f1 if q == 0 else f2
+        c = f + add_fuel + _ctg(j_next[e], m_next[e], b_next[e], jb_next[e], lo, ds, s2)
+        if c < best:
+            best, which, te_x, fuel_x = c, q, t1 if q == 0 else t2, f
+    return best, which, te_x, fuel_x
+
+
 @_njit
 def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max,
                 lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on, x_start, k):
@@ -211,23 +235,10 @@ def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, ta
                 best = c
                 arg = u
                 mode = 0
-        if x_off[0][k] != 0:
-            p1, f1, t1, p2, f2, t2 = _extremes(x_off, k, p_lo, p_hi)
-            for q in range(2):
-                p = p1 if q == 0 else p2
-                if not (p_lo <= p <= p_hi):
-                    continue
-                s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
-                if s2 < b_next[t_off] - 1e-12:
-                    continue
-                f = f1 if q == 0 else f2
-                c = f + _ctg(j_next[t_off], m_next[t_off], b_next[t_off], jb_next[t_off], lo, ds, s2)
-                if c < best:
-                    best = c
-                    arg = co + q
-                    mode = 0
-                    te_x = t1 if q == 0 else t2
-                    fuel_x = f
+        c, q, t_q, f_q = _best_extreme(x_off, k, soe, ocv, r_d, r_c, p_lo, p_hi, dt, lo, hi, e_max, j_next, m_next,
+                                       b_next, jb_next, ds, t_off, 0.0)
+        if c < best:
+            best, arg, mode, te_x, fuel_x = c, co + q, 0, t_q, f_q
     if on_ok:
         sf = start_fuel if on_mode == 2 else 0.0
         for u in range(cn):
@@ -244,24 +255,10 @@ def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, ta
                 mode = on_mode
                 te_x = np.nan
                 fuel_x = np.nan
-        x = x_start if on_mode == 2 else x_on
-        if x[0][k] != 0:
-            p1, f1, t1, p2, f2, t2 = _extremes(x, k, p_lo, p_hi)
-            for q in range(2):
-                p = p1 if q == 0 else p2
-                if not (p_lo <= p <= p_hi):
-                    continue
-                s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
-                if s2 < b_next[t_on] - 1e-12:
-                    continue
-                f = f1 if q == 0 else f2
-                c = f + sf + _ctg(j_next[t_on], m_next[t_on], b_next[t_on], jb_next[t_on], lo, ds, s2)
-                if c < best:
-                    best = c
-                    arg = cn + q
-                    mode = on_mode
-                    te_x = t1 if q == 0 else t2
-                    fuel_x = f
+        c, q, t_q, f_q = _best_extreme(x_start if on_mode == 2 else x_on, k, soe, ocv, r_d, r_c, p_lo, p_hi, dt, lo,
+                                       hi, e_max, j_next, m_next, b_next, jb_next, ds, t_on, sf)
+        if c < best:
+            best, arg, mode, te_x, fuel_x = c, cn + q, on_mode, t_q, f_q
     return best, arg, mode, te_x, fuel_x
 
 
