@@ -134,8 +134,12 @@ PARAMETERS: dict[str, ParamSpec] = {
     "braking_stop_cost_factor": ParamSpec(0.5, ("stop_cost_factor while the vehicle brakes (a braking phase usually "
                                                 "leads to low demand or a stop)"), (0.0, 100.0)),
     "stop_headroom": ParamSpec(0.0, ("no stop while pure electric (machine and battery limits) gives less than "
-                                     "(1 + this) times the steady road load torque at the current speed (0: no "
-                                     "such check)"), (0.0, 100.0)),
+                                     "(1 + this) times the shaft torque that holds the current speed (accelerating "
+                                     "at stop_reserve_accel_mps2; both 0: no such check)"), (0.0, 100.0)),
+    "stop_reserve_accel_mps2": ParamSpec(0.0, ("no stop while pure electric gives less than (1 + stop_headroom) "
+                                               "times the shaft torque that holds the current speed while "
+                                               "accelerating at this, m/s^2 (0 with stop_headroom 0: no such "
+                                               "check)"), (0.0, 5.0)),
     "stop_at_standstill": ParamSpec(True, ("stop the engine as soon as the vehicle stands (min on time kept), not "
                                            "after the accumulated idle fuel reaches the start cost"), None),
 }
@@ -373,6 +377,8 @@ class OnlineEms:
         w = 0.5 * (self._w_idle + self._w_max)
         window = battery_power_window(self._pack, 0.5 * (self._soe_lo + self._soe_hi), 1.0, self.margin)
         self.rule.decide_step(w, 10.0, 1, self.s0, self.onoff, (window.p_lo_w, window.p_hi_w))
+        if self.governor is not None:  # its pending state is never accepted
+            self.governor.decide(w, 10.0, 1, self.s0, (window.p_lo_w, window.p_hi_w), 1.0)
 
     # -- parameters -------------------------------------------------------------------------------
 
@@ -412,10 +418,9 @@ class OnlineEms:
         self.regen_gain = float(p["regen_anticipation"])
         self.use_governor = bool(p["start_governor"])
         if self.governor is not None:
-            g = self.governor
-            g.start_factor, g.stop_factor = float(p["start_cost_factor"]), float(p["stop_cost_factor"])
-            g.braking_stop_factor, g.stop_headroom = float(p["braking_stop_cost_factor"]), float(p["stop_headroom"])
-            g.stop_at_standstill = bool(p["stop_at_standstill"])
+            self.governor.configure(float(p["start_cost_factor"]), float(p["stop_cost_factor"]),
+                                    float(p["braking_stop_cost_factor"]), bool(p["stop_at_standstill"]),
+                                    float(p["stop_headroom"]), float(p["stop_reserve_accel_mps2"]))
         if hasattr(self, "integral"):  # keep the integral inside the (possibly new) bounds
             span = self.s_max - self.s_min
             self.integral = min(max(self.integral, -span), span)
@@ -502,7 +507,9 @@ class OnlineEms:
         self.s = s
         window = battery_power_window(self._pack, soe_f, dt_s, self.margin)
         p_lo, p_hi = window.p_lo_w, window.p_hi_w
-        d = self.rule.decide_step(w, t, gear, s, self.onoff, (p_lo, p_hi))
+        governed = gov is not None and self.onoff and self.use_governor  # start cost and min times
+        d = (gov.decide(w, t, gear, s, (p_lo, p_hi), dt_s) if governed
+             else self.rule.decide_step(w, t, gear, s, self.onoff, (p_lo, p_hi)))
         # the rule's P_e fit may underestimate P_e: near a limit check the true machine map, tighten once if needed
         p_fit = d.battery_power_fit_w
         pl, ph = window.plant_p_lo_w, window.plant_p_hi_w
@@ -511,12 +518,12 @@ class OnlineEms:
             if not pl <= p_true <= ph:
                 err = p_true - p_fit
                 p_lo, p_hi = min(p_lo - min(err, 0.0), 0.0), max(p_hi - max(err, 0.0), 0.0)
-                d = self.rule.decide_step(w, t, gear, s, self.onoff, (p_lo, p_hi))
-        if gov is not None:
-            if self.onoff and self.use_governor:
-                d = gov.govern(d, dt_s, w, t, gear, s, (p_lo, p_hi))  # start cost and min times (start_governor.py)
-            else:
-                gov.commit(bool(d.engine_on), dt_s)
+                d = (gov.decide(w, t, gear, s, (p_lo, p_hi), dt_s) if governed
+                     else self.rule.decide_step(w, t, gear, s, self.onoff, (p_lo, p_hi)))
+        if governed:
+            gov.accept()  # the governor's state after this step (start_governor.py)
+        elif gov is not None:
+            gov.commit(bool(d.engine_on), dt_s)
         return Decision(d.engine_on, d.engine_torque_nm, d.motor_torque_nm, d.brake_torque_nm, float(s),
                         self._status(w, t, gear, d, p_lo, p_hi))
 

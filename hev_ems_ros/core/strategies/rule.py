@@ -424,12 +424,12 @@ def pieces_at_speed(nodes, pieces, w, out):
 
 
 @_njit
-def decide_one(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_dem, s, engine_onoff, p_lo_w,
-               p_hi_w, p_aux_w, ocv_v, r_ohm, battery_losses, max_iv, limits):
-    """(engine_on, T_i, T_e, T_brake, P_batt fit, machine min, machine max, engine max torque as the curves
-    give them) of one step: the limits (``torque_limits`` with ``limits`` = (w_idle, w_max, wm_max, engine x,
-    y, machine min x, y, machine max x, y, vehicle_curves)), the node tables interpolated at w, then
-    ``prepare_step`` and ``decide_step`` (the same rule as the offline loops)."""
+def prepare_one(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_dem, p_lo_w, p_hi_w, p_aux_w, max_iv,
+                limits):
+    """The s-independent part of one step from the node tables: the limits (``torque_limits`` with ``limits`` =
+    (w_idle, w_max, wm_max, engine x, y, machine min x, y, machine max x, y, vehicle_curves)), the pieces
+    interpolated at w, then ``prepare_step``. Returns (fuel, elec, prep, iv, n_iv, ti_max, m_lo, m_hi, m_lo_raw,
+    m_hi_raw, t_eng_raw)."""
     w_idle, w_max, wm_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves = limits
     can_drive = gear > 0 and 0.0 < w and w <= w_max
     m_lo_raw, m_hi_raw, t_eng_raw, m_lo, m_hi, ti_max = torque_limits(
@@ -445,6 +445,16 @@ def decide_one(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_
     iv = np.empty((max_iv, IV_COLUMNS))
     bps = np.empty(max_iv + 1)
     n_iv = prepare_step(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w, prep, iv, bps)
+    return fuel, elec, prep, iv, n_iv, ti_max, m_lo, m_hi, m_lo_raw, m_hi_raw, t_eng_raw
+
+
+@_njit
+def decide_one(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_dem, s, engine_onoff, p_lo_w,
+               p_hi_w, p_aux_w, ocv_v, r_ohm, battery_losses, max_iv, limits):
+    """(engine_on, T_i, T_e, T_brake, P_batt fit, machine min, machine max, engine max torque as the curves
+    give them) of one step: ``prepare_one`` then ``decide_step`` (the same rule as the offline loops)."""
+    fuel, elec, prep, iv, n_iv, ti_max, _, _, m_lo_raw, m_hi_raw, t_eng_raw = prepare_one(
+        nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_dem, p_lo_w, p_hi_w, p_aux_w, max_iv, limits)
     on, ti, te, tb, p = decide_step(k, t_dem, ti_max, fuel, elec, p_aux_w, ocv_v, r_ohm, prep, iv, n_iv, s,
                                     engine_onoff, battery_losses)
     return on, ti, te, tb, p, m_lo_raw, m_hi_raw, t_eng_raw
@@ -461,4 +471,4 @@ def electric_power_fit(nodes, electric_pieces, w, te):
 __all__ = ["IV_COLUMNS", "PREP_COLUMNS", "battery_torque_bounds", "best_engine_on_torque", "decide_one",
            "decide_step", "decide_steps_loop", "electric_power_fit", "eq27_hamiltonian", "eq28_machine_torque",
            "eq31_engine_off", "eq7_battery_current", "interp_curve", "larger_root", "machine_torque_window",
-           "max_intervals", "prepare_step", "prepare_steps_loop", "torque_limits"]
+           "max_intervals", "prepare_one", "prepare_step", "prepare_steps_loop", "torque_limits"]

@@ -12,169 +12,265 @@ causal rule can guarantee (it never pays more than twice what hindsight would fo
   electric cannot meet the demand (H_off infinite) the engine starts at once.
 - engine on, stopping would be better (H_on > H_off; at a standstill or braking H_on - H_off is the
   idle fuel power): accumulate B += (H_on - H_off) dt; stop when B >= ``stop_cost_factor`` x C (a stop
-  commits to a later start).
-- The accumulator decays to 0 whenever the other state is the better one again (the evidence is gone).
-- Min times: after a start the engine stays on ``min_on_s``, after a stop it stays off ``min_off_s``
-  (the off-run before the first start is exempt), except where the demand needs the engine.
+  commits to a later start; ``braking_stop_cost_factor`` while braking).
+- The accumulator restarts from 0 whenever the other state is the better one again (the evidence is gone).
+- Min times are hard constraints: after a start the engine stays on ``min_on_s``, after a stop it stays
+  off ``min_off_s`` (the off-run before the first start is exempt). The one exception is a demand that
+  pure electric cannot meet inside ``min_off_s``: the engine starts (the plant counts the short off-run
+  as a breach; the governor counts it too, as ``forced_breaches``).
+- Stop reserve: a stop commits to ``min_off_s`` of pure electric, so no stop while pure electric
+  (machine and battery limits at this step) gives less than (1 + ``stop_headroom``) times the shaft
+  torque that holds the current speed while accelerating at ``stop_reserve_accel_mps2`` (road load and
+  m a through the gear ratio, gearbox losses neglected). This is what keeps the forced starts of the
+  previous point rare.
 
-The candidates are the PMP rule's own: its decision at s, and the other engine state's split (the rule
-with the engine always on, or the pure-electric split), so every split stays the rule's balanced one.
+The candidates are the PMP rule's own (``rule.prepare_step`` / ``rule.decide_step`` /
+``rule.best_engine_on_torque``): its decision at s, and the other engine state's split (the rule with
+the engine always on, or the pure-electric split), so every split stays the rule's balanced one. One
+numba call per step (``governed_step``) gives the rule's decision, both candidates, their
+Hamiltonians and the switching rule's choice (``switch``).
 """
 from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
-from ..cycles import shaft_load
 from ..vehicle.model import Vehicle
 from . import rule
 from .pmp import OneStepDecision, ScalarPmpRule
 
 MIN_TIME_TOLERANCE_S = 1e-9
 
+# state vector of the switching rule (float64)
+ST_ON, ST_RUN_S, ST_ACC_J, ST_STARTS, ST_FORCED = range(5)
+ST_SIZE = 5
+# parameter vector
+(P_START_FACTOR, P_STOP_FACTOR, P_BRAKING_FACTOR, P_STOP_AT_STANDSTILL, P_HEADROOM, P_RESERVE_ACCEL,
+ P_START_FUEL_J, P_START_ELECTRIC_J, P_MIN_ON_S, P_MIN_OFF_S, P_HAS_START) = range(11)
+PAR_SIZE = 11
+# road vector: mass kg, rolling force N (m g c_rr), drag coefficient 0.5 rho A c_d (N s^2/m^2), wheel radius m
+R_MASS, R_ROLL, R_DRAG, R_WHEEL = range(4)
+
+_njit = numba.njit(cache=True, nogil=True)
+
+
+@_njit
+def reserve_torque_nm(road, ratios, w, gear, accel_mps2):
+    """Shaft torque that holds the speed of shaft speed ``w`` in ``gear`` while accelerating at ``accel_mps2``:
+    (rolling + drag + m a) r / ratio (gearbox losses neglected); 0 at a standstill or in neutral."""
+    if gear <= 0 or gear >= ratios.size or w <= 0.0:
+        return 0.0
+    ratio = ratios[gear]
+    if ratio <= 0.0:
+        return 0.0
+    v = w / ratio * road[R_WHEEL]
+    force = road[R_ROLL] + road[R_DRAG] * v * v + road[R_MASS] * accel_mps2
+    return force * road[R_WHEEL] / ratio
+
+
+@_njit
+def switch(state, out, par, h_on, h_off, off_ok, cost_j, dt, braking, standstill, ev_max_nm, reserve_nm):
+    """The switching rule of the module docstring for one step: reads ``state``, writes the state after this
+    step into ``out`` (both ST_SIZE floats), returns the engine state. ``h_on``/``h_off`` the two candidates'
+    Hamiltonians (W; h_off unused when ``off_ok`` is false), ``cost_j`` the start cost C at this step's s,
+    ``ev_max_nm`` the most shaft torque pure electric gives at this step, ``reserve_nm`` the stop reserve's
+    torque (``reserve_torque_nm``)."""
+    for i in range(ST_SIZE):
+        out[i] = state[i]
+    was_on = state[ST_ON] != 0.0
+    run_s = state[ST_RUN_S]
+    acc = state[ST_ACC_J]
+    if par[P_HAS_START] == 0.0:  # no start model: the rule's own choice
+        want = not (off_ok and h_on > h_off)
+    elif was_on:
+        if not off_ok or run_s < par[P_MIN_ON_S] - MIN_TIME_TOLERANCE_S:
+            want = True
+            acc = 0.0
+        elif standstill and par[P_STOP_AT_STANDSTILL] != 0.0:
+            want = False  # standing: the engine only burns idle fuel until the next start
+        elif (not standstill and (par[P_HEADROOM] > 0.0 or par[P_RESERVE_ACCEL] > 0.0)
+              and ev_max_nm < (1.0 + par[P_HEADROOM]) * reserve_nm):
+            want = True  # a stop here would likely be followed by a forced start inside min_off_s
+            acc = 0.0
+        else:
+            gain = h_on - h_off
+            acc = acc + gain * dt if gain > 0.0 else 0.0
+            factor = par[P_BRAKING_FACTOR] if braking else par[P_STOP_FACTOR]
+            want = not acc >= factor * cost_j
+    else:
+        if not off_ok:
+            want = True
+            if run_s < par[P_MIN_OFF_S] - MIN_TIME_TOLERANCE_S:
+                out[ST_FORCED] += 1.0  # demand beyond pure electric inside min_off_s
+        elif run_s < par[P_MIN_OFF_S] - MIN_TIME_TOLERANCE_S:
+            want = False
+            acc = 0.0
+        else:
+            gain = h_off - h_on
+            acc = acc + gain * dt if gain > 0.0 else 0.0
+            want = acc >= par[P_START_FACTOR] * cost_j
+    if want != was_on:
+        if want:
+            out[ST_STARTS] += 1.0
+        out[ST_ON] = 1.0 if want else 0.0
+        run_s = 0.0
+        acc = 0.0
+    out[ST_RUN_S] = run_s + dt
+    out[ST_ACC_J] = acc
+    return want
+
+
+@_njit
+def governed_step(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_dem, s, p_lo_w, p_hi_w, p_aux_w,
+                  ocv_v, r_ohm, battery_losses, max_iv, limits, dt, state, out, par, road, ratios):
+    """One governed decision: the rule's candidates at s (``rule.prepare_one``, ``rule.decide_step`` with and
+    without engine stop), their Hamiltonians (``rule.eq27_hamiltonian``), then ``switch``. Returns the split of
+    the chosen engine state as ``rule.decide_one`` does (engine_on, T_i, T_e, T_brake, P_batt fit, machine min,
+    machine max, engine max torque); the state after the step goes to ``out``."""
+    fuel, elec, prep, iv, n_iv, ti_max, m_lo, m_hi, m_lo_raw, m_hi_raw, t_eng_raw = rule.prepare_one(
+        nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_dem, p_lo_w, p_hi_w, p_aux_w, max_iv, limits)
+    traction = prep[rule.PREP_TRACTION] != 0.0
+    standstill = prep[rule.PREP_STANDSTILL] != 0.0
+    if traction:
+        # the engine-on candidate: the rule with the engine always on (Eq. 28 on the intervals)
+        _, ti_on, te_on, tb_on, p_on = rule.decide_step(k, t_dem, ti_max, fuel, elec, p_aux_w, ocv_v, r_ohm, prep,
+                                                        iv, n_iv, s, False, battery_losses)
+        h_on = rule.eq27_hamiltonian(rule.max_of_pieces_at(fuel, ti_on), p_on, s, ocv_v, r_ohm, battery_losses)
+        off_ok = prep[rule.PREP_OFF_OK] != 0.0
+        te_off, tb_off, p_off = prep[rule.PREP_TE_OFF], 0.0, prep[rule.PREP_P_OFF]
+    else:  # braking or standstill: the same split either way, the engine on costs its zero-torque fuel
+        te_on = te_off = prep[rule.PREP_TE_BRAKE]
+        tb_on = tb_off = np.minimum(t_dem - k * te_on, 0.0)
+        p_on = p_off = prep[rule.PREP_P_BRAKE]
+        ti_on = 0.0
+        h_on = rule.eq27_hamiltonian(prep[rule.PREP_A0], p_on, s, ocv_v, r_ohm, battery_losses)
+        off_ok = True
+    h_off = rule.eq27_hamiltonian(0.0, p_off, s, ocv_v, r_ohm, battery_losses)
+    cost = par[P_START_FUEL_J] + s * par[P_START_ELECTRIC_J]
+    _, e_hi = rule.machine_torque_window(elec, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w)
+    ev_max = k * np.maximum(e_hi, 0.0)
+    reserve = 0.0
+    if par[P_HEADROOM] > 0.0 or par[P_RESERVE_ACCEL] > 0.0:
+        reserve = reserve_torque_nm(road, ratios, w, gear, par[P_RESERVE_ACCEL])
+    on = switch(state, out, par, h_on, h_off, off_ok, cost, dt, t_dem < 0.0, standstill, ev_max, reserve)
+    if on:
+        return True, ti_on, te_on, tb_on, p_on, m_lo_raw, m_hi_raw, t_eng_raw
+    return False, 0.0, te_off, tb_off, p_off, m_lo_raw, m_hi_raw, t_eng_raw
+
 
 class StartGovernor:
-    """Engine-state memory and the switching rule of the module docstring (one per EMS run)."""
+    """Engine-state memory and the switching rule of the module docstring (one per EMS run).
+
+    ``decide`` gives the governed split of one step and keeps the state it leads to pending until ``accept``
+    (so the caller may decide the same step again, e.g. with a tighter battery window); ``commit`` records a
+    step decided without the governor (fallback, plan, governor off)."""
 
     def __init__(self, vehicle: Vehicle, pmp_rule: ScalarPmpRule) -> None:
         self.vehicle = vehicle
         self.rule = pmp_rule
         self.start = vehicle.engine.start
         self.lhv = float(vehicle.engine.fuel_lhv_j_per_g)
-        self.start_factor = 0.5
-        self.stop_factor = 1.0
-        self.stop_at_standstill = True
-        self.braking_stop_factor = 0.5
-        self.stop_headroom = 0.0
-        self.electric_max_nm = math.inf
-        self._fp = np.empty_like(pmp_rule.fuel_pieces[:, 0, :])  # one speed's fuel pieces (P, 3)
+        b, tr = vehicle.body, vehicle.transmission
+        self._road = np.array([b.mass_kg, b.mass_kg * b.gravity_mps2 * b.rolling_resistance_coeff,
+                               0.5 * b.air_density_kg_m3 * b.frontal_area_m2 * b.drag_coefficient, b.wheel_radius_m])
+        self._ratios = np.ascontiguousarray(np.concatenate([[0.0], np.asarray(tr.gear_ratios, dtype=float)]))
+        self._par = np.zeros(PAR_SIZE)
+        st = self.start
+        if st is not None:
+            self._par[P_HAS_START] = 1.0
+            self._par[P_START_FUEL_J] = self.lhv * st.fuel_g
+            self._par[P_START_ELECTRIC_J] = st.electric_energy_j
+            self._par[P_MIN_ON_S], self._par[P_MIN_OFF_S] = st.min_on_s, st.min_off_s
+        self.configure()
+        self._state = np.zeros(ST_SIZE)
+        self._out = np.zeros(ST_SIZE)
         self.reset()
 
+    def configure(self, start_factor: float = 0.5, stop_factor: float = 1.0, braking_stop_factor: float = 0.5,
+                  stop_at_standstill: bool = True, stop_headroom: float = 0.0, stop_reserve_accel_mps2: float = 0.0
+                  ) -> None:
+        """The switching rule's parameters (docs/ONLINE_EMS.md; the EMS passes its ROS parameters)."""
+        p = self._par
+        p[P_START_FACTOR], p[P_STOP_FACTOR], p[P_BRAKING_FACTOR] = start_factor, stop_factor, braking_stop_factor
+        p[P_STOP_AT_STANDSTILL] = 1.0 if stop_at_standstill else 0.0
+        p[P_HEADROOM], p[P_RESERVE_ACCEL] = stop_headroom, stop_reserve_accel_mps2
+
     def reset(self) -> None:
-        self.engine_on = False
-        self.run_s = math.inf  # the off-run before the first start is exempt
-        self.acc_j = 0.0
-        self.starts = 0
+        self._state[:] = 0.0
+        self._state[ST_RUN_S] = math.inf  # the off-run before the first start is exempt
+        self._out[:] = self._state
+
+    # -- the state ---------------------------------------------------------------------------------
+
+    @property
+    def engine_on(self) -> bool:
+        return bool(self._state[ST_ON])
+
+    @property
+    def run_s(self) -> float:
+        """Time in the present engine state, s (inf before the first start)."""
+        return float(self._state[ST_RUN_S])
+
+    @property
+    def acc_j(self) -> float:
+        return float(self._state[ST_ACC_J])
+
+    @property
+    def starts(self) -> int:
+        return int(self._state[ST_STARTS])
+
+    @property
+    def forced_breaches(self) -> int:
+        """Starts inside ``min_off_s`` because pure electric could not meet the demand."""
+        return int(self._state[ST_FORCED])
+
+    def set_state(self, engine_on: bool, run_s: float, acc_j: float = 0.0) -> None:
+        """Put the memory in a given state (tests, or an EMS taking over a running engine)."""
+        self._state[ST_ON], self._state[ST_RUN_S], self._state[ST_ACC_J] = float(engine_on), run_s, acc_j
 
     def start_cost_j(self, s: float) -> float:
         st = self.start
         return 0.0 if st is None else self.lhv * st.fuel_g + s * st.electric_energy_j
 
-    # -- the rule's two candidates ---------------------------------------------------------------
+    def road_load_nm(self, w: float, gear: int, accel_mps2: float = 0.0) -> float:
+        """Shaft torque that holds the present speed (accelerating at ``accel_mps2``) in ``gear`` at shaft speed
+        ``w`` (``reserve_torque_nm``)."""
+        return float(reserve_torque_nm(self._road, self._ratios, float(w), int(gear), float(accel_mps2)))
 
-    def off_split(self, w: float, t: float, gear: int, window: tuple[float, float],
-                  limits: OneStepDecision | None = None):
-        """(feasible, T_e, T_brake) of the engine-off split: pure electric in traction within the machine
-        limits and the battery window (the rule's own off test); braking and standstill: the rule's split."""
+    # -- decisions ---------------------------------------------------------------------------------
+
+    def decide(self, w: float, t: float, gear: int, s: float, window: tuple[float, float],
+               dt: float) -> OneStepDecision:
+        """The governed split of this step (``governed_step``); the state it leads to is pending (``accept``)."""
         r = self.rule
-        k = r.k
-        if limits is None:
-            limits = r.decide_step(w, t, gear, 1.0, True, window)
-        m_lo, m_hi = limits.machine_min_torque_nm, limits.machine_max_torque_nm
-        p_lo, p_hi = window
-        if w <= 0.0 or gear <= 0 or t < 0.0:
-            d = r.decide_step(w, t, gear, 1.0, True, window)  # s-independent there
-            self.electric_max_nm = k * m_hi
-            return True, d.motor_torque_nm, d.brake_torque_nm
-        te = t / k
-        tol = 1e-9 * max(1.0, abs(te))
-        p = r.electric_power_fit(w, te) + r.p_aux
-        p_max = r.electric_power_fit(w, m_hi) + r.p_aux
-        self.electric_max_nm = k * m_hi if p_max <= p_hi else k * max(te, 0.0) if p <= p_hi else 0.0
-        ok = m_lo - tol <= te <= m_hi + tol and p_lo - 1e-9 <= p <= p_hi + 1e-9
-        return ok, te, 0.0
+        on, ti, te, tb, p, m_lo_raw, m_hi_raw, t_eng_raw = governed_step(
+            r.speeds_radps, r.fuel_pieces, r.electric_pieces, r.fuel_c0_idle, r.k, w, gear, t, s, window[0],
+            window[1], r.p_aux, r.ocv_v, r.r_ohm, False, r.max_intervals, r._limit_tables, dt, self._state,
+            self._out, self._par, self._road, self._ratios)
+        return OneStepDecision(on, ti, te, tb, p, m_lo_raw, m_hi_raw, t_eng_raw)
 
-    def road_load_nm(self, w: float, gear: int) -> float:
-        """Shaft torque that holds the present speed (no acceleration) in ``gear`` at shaft speed ``w``:
-        rolling resistance and drag through the gearbox (Eq. 1-5)."""
-        tr, body = self.vehicle.transmission, self.vehicle.body
-        ratio = float(tr.ratio(np.array([gear]))[0])
-        if ratio <= 0.0 or w <= 0.0:
-            return 0.0
-        vbar = np.array([w / ratio * body.wheel_radius_m])
-        return float(shaft_load(self.vehicle, vbar, np.zeros(1), np.array([gear]))[1][0])
+    def accept(self) -> None:
+        """Make the state of the last ``decide`` the present one."""
+        self._state, self._out = self._out, self._state
 
-    def hamiltonian_w(self, w: float, gear: int, on: bool, ti: float, te: float, s: float) -> float:
-        """H = P_fuel(T_i) (engine on) + s (P_e(T_e) + P_aux) on the convex model, W."""
-        r = self.rule
-        can_drive = gear > 0 and 0.0 < w <= r.w_max
-        fuel = 0.0
-        if on:
-            if can_drive:
-                rule.pieces_at_speed(r.speeds_radps, r.fuel_pieces, float(w), self._fp)
-                fuel = float(rule.max_of_pieces_at(self._fp, float(ti)))
-            else:
-                fuel = float(np.max(r.fuel_c0_idle))
-        return fuel + s * (r.electric_power_fit(w, te) + r.p_aux)
-
-    def govern(self, d: OneStepDecision, dt: float, w: float, t: float, gear: int, s: float,
-               window: tuple[float, float]) -> OneStepDecision:
-        """The rule's decision ``d`` with the engine state chosen by ``choose``; the split of that state is the
-        rule's (engine always on) or the pure-electric one."""
-        if d.engine_on:
-            on_d = d
-        else:
-            on_d = self.rule.decide_step(w, t, gear, s, False, window)
-        off = self.off_split(w, t, gear, window, d)
-        on = self.choose(dt, w, t, gear, s, window, bool(d.engine_on),
-                         (on_d.engine_torque_nm, on_d.motor_torque_nm, on_d.brake_torque_nm), off)
-        if on == bool(d.engine_on):
-            return d
-        if on:
-            return on_d
-        te, tb = off[1], off[2]
-        return d._replace(engine_on=False, engine_torque_nm=0.0, motor_torque_nm=float(te), brake_torque_nm=float(tb),
-                          battery_power_fit_w=self.rule.electric_power_fit(w, te) + self.rule.p_aux)
-
-    # -- the switching rule ----------------------------------------------------------------------
-
-    def choose(self, dt: float, w: float, t: float, gear: int, s: float, window: tuple[float, float],
-               pmp_on: bool, on_split, off_split) -> bool:
-        """The engine state of this step: ``on_split`` = (T_i, T_e, T_brake) with the engine on,
-        ``off_split`` = (feasible, T_e, T_brake) with it off; ``pmp_on`` the rule's own choice."""
-        st = self.start
-        off_ok = off_split[0]
-        if st is None:
-            want = pmp_on
-        else:
-            h_on = self.hamiltonian_w(w, gear, True, on_split[0], on_split[1], s)
-            h_off = self.hamiltonian_w(w, gear, False, 0.0, off_split[1], s) if off_ok else math.inf
-            cost = self.start_cost_j(s)
-            if self.engine_on:
-                if not off_ok or self.run_s < st.min_on_s - MIN_TIME_TOLERANCE_S:
-                    want = True
-                    self.acc_j = 0.0
-                elif self.stop_at_standstill and (w <= 0.0 or gear <= 0):
-                    want = False  # standing: the engine only burns idle fuel until the next start
-                elif (self.stop_headroom > 0.0
-                      and self.electric_max_nm < (1.0 + self.stop_headroom) * self.road_load_nm(w, gear)):
-                    want = True  # pure electric could not even hold this speed with some reserve: a stop here
-                    self.acc_j = 0.0  # would be followed by a forced start inside min_off_s
-                else:
-                    gain = h_on - h_off
-                    self.acc_j = self.acc_j + gain * dt if gain > 0.0 else 0.0
-                    factor = self.braking_stop_factor if t < 0.0 else self.stop_factor
-                    want = not self.acc_j >= factor * cost
-            else:
-                if not off_ok:
-                    want = True
-                elif self.run_s < st.min_off_s - MIN_TIME_TOLERANCE_S:
-                    want = False
-                    self.acc_j = 0.0
-                else:
-                    gain = h_off - h_on
-                    self.acc_j = self.acc_j + gain * dt if gain > 0.0 else 0.0
-                    want = self.acc_j >= self.start_factor * cost
-        self.commit(want, dt)
-        return want
+    def switch_step(self, h_on: float, h_off: float, off_ok: bool, s: float, dt: float, braking: bool = False,
+                    standstill: bool = False, ev_max_nm: float = math.inf, reserve_nm: float = 0.0) -> bool:
+        """``switch`` on given Hamiltonians (W) and accepted at once: the rule alone, for tests and tools."""
+        on = bool(switch(self._state, self._out, self._par, float(h_on), float(h_off), bool(off_ok),
+                         self.start_cost_j(s), float(dt), bool(braking), bool(standstill), float(ev_max_nm),
+                         float(reserve_nm)))
+        self.accept()
+        return on
 
     def commit(self, on: bool, dt: float) -> None:
-        """Record this step's engine state (also for decisions made without the rule: fallback, plan)."""
-        if on != self.engine_on:
+        """Record this step's engine state (decisions made without the governor: fallback, plan)."""
+        st = self._state
+        if bool(on) != bool(st[ST_ON]):
             if on:
-                self.starts += 1
-            self.engine_on = on
-            self.run_s = 0.0
-            self.acc_j = 0.0
-        self.run_s += dt
+                st[ST_STARTS] += 1.0
+            st[ST_ON] = 1.0 if on else 0.0
+            st[ST_RUN_S] = 0.0
+            st[ST_ACC_J] = 0.0
+        st[ST_RUN_S] += dt
