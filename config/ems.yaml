@@ -44,13 +44,17 @@ hev_ems:
     engine_onoff: true
     # with the vehicle's start model: switch the engine by the start cost and keep the min on/off times (start_governor.py; false: the plain PMP rule)
     start_governor: true
+    # time_constant_s while the start governor decides the engine state (a start model, engine_onoff and start_governor); 0: time_constant_s [0.0, 1000000.0]
+    governed_time_constant_s: 120.0
     # start when the Hamiltonian lost by staying off, accumulated, reaches this times the start cost H_f fuel_g + s electric_energy_j [0.0, 100.0]
-    start_cost_factor: 0.5
+    start_cost_factor: 0.35
     # stop when the Hamiltonian lost by staying on, accumulated, reaches this times the start cost [0.0, 100.0]
-    stop_cost_factor: 1.0
+    stop_cost_factor: 0.75
     # stop_cost_factor while the vehicle brakes (a braking phase usually leads to low demand or a stop) [0.0, 100.0]
     braking_stop_cost_factor: 0.5
-    # no stop while pure electric (machine and battery limits) gives less than (1 + this) times the steady road load torque at the current speed (0: no such check) [0.0, 100.0]
+    # no stop while pure electric (machine and battery limits) gives less than (1 + this) times the shaft torque that holds the current speed (accelerating at stop_reserve_accel_mps2; both 0: no such check) [0.0, 100.0]
     stop_headroom: 0.0
+    # no stop while pure electric gives less than (1 + stop_headroom) times the shaft torque that holds the current speed while accelerating at this, m/s^2 (0 with stop_headroom 0: no such check) [0.0, 5.0]
+    stop_reserve_accel_mps2: 0.0
     # stop the engine as soon as the vehicle stands (min on time kept), not after the accumulated idle fuel reaches the start cost
     stop_at_standstill: true

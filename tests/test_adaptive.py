@@ -101,13 +101,13 @@ def test_s_moves_the_right_way_with_the_soe_error(vehicle, model, tuning):
         assert s_low > s_mid > s_high
         assert s_low - s_mid == pytest.approx(ems.kp_at(v) * 0.01)
     # nominal gain from the time constant: Kp = E_max / (G tau)
-    tau = PARAMETERS["time_constant_s"].default
+    tau = ems.time_constant_s  # time_constant_s, or governed_time_constant_s with the start governor
     assert ems.kp == pytest.approx(tuning.energy_j / (tuning.sensitivity_w * tau))
 
 
 def test_gain_is_scheduled_on_speed(vehicle, model, tuning):
     ems = make(vehicle, model, tuning)
-    tau, floor = PARAMETERS["time_constant_s"].default, PARAMETERS["gain_floor_rel"].default
+    tau, floor = ems.time_constant_s, PARAMETERS["gain_floor_rel"].default
     # at each node Kp(v) = E_max / (G(v) tau), G floored: weak sensitivity (low speed) -> high gain
     for v, g in zip(tuning.gain_speeds_mps, tuning.gain_sensitivity_w):
         g_used = max(g, floor * tuning.sensitivity_w)
@@ -269,8 +269,16 @@ def test_set_params_validates_and_takes_effect(ems):
     with pytest.raises(UserError, match="soe_target"):
         ems.set_params({"soe_target": 0.95})  # outside this battery's window
     kp = ems.kp
-    ems.set_params({"time_constant_s": 2 * PARAMETERS["time_constant_s"].default})
+    # this vehicle has a start model: the governed loop's time constant applies, else time_constant_s
+    assert ems.time_constant_s == PARAMETERS["governed_time_constant_s"].default
+    ems.set_params({"governed_time_constant_s": 2 * ems.time_constant_s})
     assert ems.kp == pytest.approx(kp / 2)
+    ems.set_params({"governed_time_constant_s": 0.0, "time_constant_s": 50.0})
+    assert ems.time_constant_s == 50.0
+    ems.set_params({"governed_time_constant_s": 120.0, "start_governor": False})
+    assert ems.time_constant_s == 50.0
+    ems.set_params({"start_governor": True})
+    assert ems.time_constant_s == 120.0
     ems.set_params({"s0": 3.1, "regen_anticipation": 0.0})
     assert ems.update_factor(ems.soe_target, 1.0, 30.0) == pytest.approx(3.1, rel=1e-12)
     ems.set_params({"regen_anticipation": 1.0})

@@ -328,55 +328,103 @@ def test_start_none_file_equals_no_start_cost(tmp_path, vehicle, capsys):
 # ------------------------------------------------------------------------------------------------
 # the online EMS: start governor
 
-class _ScriptedGovernor:
-    """StartGovernor with scripted Hamiltonians (W): tests the switching rule alone."""
+def _governor(vehicle, **params):
+    """A StartGovernor of ``vehicle`` with the whole start cost as both thresholds (hand-checkable)."""
+    from hev_ems_ros.core.convex_model import fit_convex_model
+    from hev_ems_ros.core.strategies.pmp import ScalarPmpRule
+    from hev_ems_ros.core.strategies.start_governor import StartGovernor
 
-    @staticmethod
-    def make(vehicle, h_on, h_off):
-        from hev_ems_ros.core.strategies.pmp import ScalarPmpRule
-        from hev_ems_ros.core.strategies.start_governor import StartGovernor
-
-        class G(StartGovernor):
-            def hamiltonian_w(self, w, gear, on, ti, te, s):
-                return self.script_on if on else self.script_off
-
-        from hev_ems_ros.core.convex_model import fit_convex_model
-
-        g = G(vehicle, ScalarPmpRule(fit_convex_model(vehicle), vehicle))
-        g.script_on, g.script_off = h_on, h_off
-        g.start_factor = g.stop_factor = 1.0  # the rule with whole start costs
-        g.braking_stop_factor = 0.5
-        return g
+    g = StartGovernor(vehicle, ScalarPmpRule(fit_convex_model(vehicle), vehicle))
+    g.configure(**{"start_factor": 1.0, "stop_factor": 1.0, "braking_stop_factor": 0.5, "stop_at_standstill": True,
+                   "stop_headroom": 0.0, "stop_reserve_accel_mps2": 0.0, **params})
+    return g
 
 
 def test_governor_starts_when_the_lost_hamiltonian_reaches_the_start_cost(vehicle):
+    """The switching rule (``start_governor.switch``) on scripted Hamiltonians (W), 1 s steps."""
     st = EngineStart(fuel_g=0.1, electric_energy_j=1000.0, min_on_s=3.0, min_off_s=2.0)
     veh = _with_start(vehicle, st)
-    g = _ScriptedGovernor.make(veh, 0.0, 1000.0)  # on is better by 1 kW
+    g = _governor(veh)
     s = 2.0
-    cost = 42600.0 * 0.1 + s * 1000.0  # 6260 J -> 7 steps of 1 kJ
+    cost = veh.engine.fuel_lhv_j_per_g * 0.1 + s * 1000.0  # 6260 J with 42.6 kJ/g -> 7 steps of 1 kJ
     assert g.start_cost_j(s) == pytest.approx(cost)
-    split_on, split_off = (10.0, 0.0, 0.0), (True, 10.0, 0.0)
-    seq = [g.choose(1.0, 100.0, 10.0, 2, s, (-1e5, 1e5), True, split_on, split_off) for _ in range(9)]
-    assert seq == [False] * 6 + [True] * 3 and g.starts == 1
-    # now off is better by 10 kW: held on until min_on_s (3 steps) has passed, then the accumulated loss
-    # must reach the start cost (10 kJ per step: at once)
-    g.script_on, g.script_off = 10000.0, 0.0
-    g2 = _ScriptedGovernor.make(veh, 10000.0, 0.0)
-    g2.engine_on, g2.run_s = True, 1.0  # started one step ago
-    seq = [g2.choose(1.0, 100.0, 10.0, 2, s, (-1e5, 1e5), False, split_on, split_off) for _ in range(4)]
-    assert seq == [True, True, False, False]
+    steps = math.ceil(cost / 1000.0)
+    seq = [g.switch_step(0.0, 1000.0, True, s, 1.0) for _ in range(steps + 2)]  # on better by 1 kW
+    assert seq == [False] * (steps - 1) + [True] * 3 and g.starts == 1 and g.forced_breaches == 0
+    # off better by 10 kW: held on until min_on_s (3 s) has passed, then 10 kJ >= C at once
+    g2 = _governor(veh)
+    g2.set_state(True, 1.0)  # started one step ago
+    assert [g2.switch_step(10000.0, 0.0, True, s, 1.0) for _ in range(4)] == [True, True, False, False]
+    # off better by 2.5 kW: 2.5, 5.0, 7.5 kJ -> stops at the third step (7.5 kJ >= 6.26 kJ)
+    g2b = _governor(veh)
+    g2b.set_state(True, 3.0)
+    assert [g2b.switch_step(2500.0, 0.0, True, s, 1.0) for _ in range(3)] == [True, True, False]
+    # while braking the threshold is braking_stop_factor C = 3.13 kJ: 2.5, 5.0 -> second step
+    g2c = _governor(veh)
+    g2c.set_state(True, 3.0)
+    assert [g2c.switch_step(2500.0, 0.0, True, s, 1.0, braking=True) for _ in range(2)] == [True, False]
+    # the accumulator restarts when the other state is better again
+    g2d = _governor(veh)
+    g2d.set_state(True, 3.0)
+    seq = [g2d.switch_step(h, 0.0, True, s, 1.0) for h in (5000.0, -1.0, 5000.0, 5000.0)]
+    assert seq == [True, True, True, False]
     # standing with the engine on: stops once min_on_s has passed, whatever the accumulated Hamiltonian
-    g3 = _ScriptedGovernor.make(veh, 1.0, 0.0)
-    g3.engine_on, g3.run_s = True, 3.0
-    assert g3.choose(1.0, 0.0, 0.0, 1, s, (-1e5, 1e5), False, split_on, (True, 0.0, 0.0)) is False
-    # braking at speed: the accumulated idle fuel must reach the start cost first
-    g3.engine_on, g3.run_s = True, 3.0
-    assert g3.choose(1.0, 100.0, -5.0, 2, s, (-1e5, 1e5), False, split_on, (True, -5.0, 0.0)) is True
-    # off infeasible (the demand needs the engine): starts at once, even inside min_off_s
-    g4 = _ScriptedGovernor.make(veh, 0.0, 0.0)
-    g4.engine_on, g4.run_s = False, 0.5
-    assert g4.choose(1.0, 100.0, 50.0, 2, s, (-1e5, 1e5), True, split_on, (False, 0.0, 0.0)) is True
+    g3 = _governor(veh)
+    g3.set_state(True, 3.0)
+    assert g3.switch_step(1.0, 0.0, True, s, 1.0, standstill=True) is False
+    g3.set_state(True, 2.0)
+    assert g3.switch_step(1.0, 0.0, True, s, 1.0, standstill=True) is True  # min on first
+    # off infeasible (the demand needs the engine): starts at once, even inside min_off_s, and says so
+    g4 = _governor(veh)
+    g4.set_state(False, 1.0)
+    assert g4.switch_step(0.0, 0.0, False, s, 1.0) is True and g4.forced_breaches == 1
+    # ... but not counted as forced once min_off_s has passed
+    g5 = _governor(veh)
+    g5.set_state(False, 2.0)
+    assert g5.switch_step(0.0, 0.0, False, s, 1.0) is True and g5.forced_breaches == 0
+    # inside min_off_s the engine stays off however much better on would be (a hard constraint)
+    g6 = _governor(veh)
+    g6.set_state(False, 0.0)
+    assert [g6.switch_step(0.0, 1e9, True, s, 1.0) for _ in range(3)] == [False, False, True]
+
+
+def test_governor_stop_reserve(vehicle):
+    """No stop while pure electric gives less than (1 + headroom) x the torque that holds the speed while
+    accelerating at stop_reserve_accel_mps2; the reserve torque by hand: (m g c_rr + 0.5 rho A c_d v^2 + m a) r / i."""
+    veh = _with_start(vehicle, EngineStart(fuel_g=0.1, electric_energy_j=1000.0, min_on_s=3.0, min_off_s=2.0))
+    g = _governor(veh, stop_headroom=0.1, stop_reserve_accel_mps2=0.5)
+    b, tr = veh.body, veh.transmission
+    gear, w = 3, 200.0
+    ratio = float(tr.gear_ratios[gear - 1])
+    v = w / ratio * b.wheel_radius_m
+    force = (b.mass_kg * b.gravity_mps2 * b.rolling_resistance_coeff
+             + 0.5 * b.air_density_kg_m3 * b.frontal_area_m2 * b.drag_coefficient * v * v + b.mass_kg * 0.5)
+    reserve = force * b.wheel_radius_m / ratio
+    assert g.road_load_nm(w, gear, 0.5) == pytest.approx(reserve, rel=1e-12)
+    assert g.road_load_nm(w, 0, 0.5) == 0.0 and g.road_load_nm(0.0, gear, 0.5) == 0.0
+    # off better by 1 MW (the stop is due at once), but pure electric gives only 1.05 x the reserve: kept on
+    g.set_state(True, 5.0)
+    assert g.switch_step(1e6, 0.0, True, 2.0, 1.0, ev_max_nm=1.05 * reserve, reserve_nm=reserve) is True
+    assert g.switch_step(1e6, 0.0, True, 2.0, 1.0, ev_max_nm=1.2 * reserve, reserve_nm=reserve) is False
+
+
+def test_governed_step_matches_the_rule_without_start_model(vehicle, nedc):
+    """Without a start model the governed kernel is the plain rule (same candidates, Eq. 31), step by step."""
+    from hev_ems_ros.core.convex_model import fit_convex_model
+    from hev_ems_ros.core.strategies.pmp import ScalarPmpRule
+    from hev_ems_ros.core.strategies.start_governor import StartGovernor
+
+    veh = vehicle.without_start_cost()
+    r = ScalarPmpRule(fit_convex_model(veh), veh)
+    g = StartGovernor(veh, r)
+    demand = compute_demand(nedc, veh)
+    for k in range(0, demand.steps, 7):
+        w, t, gear = float(demand.shaft_speed_radps[k]), float(demand.shaft_torque_nm[k]), int(demand.gear[k])
+        a = r.decide_step(w, t, gear, 2.5, True, (-2e4, 2e4))
+        b = g.decide(w, t, gear, 2.5, (-2e4, 2e4), 1.0)
+        g.accept()
+        assert a.engine_on == b.engine_on
+        np.testing.assert_allclose(a[1:], b[1:], rtol=1e-12, atol=1e-9)
 
 
 def test_online_ems_keeps_min_times_and_starts_less(vehicle, nedc):
@@ -393,6 +441,31 @@ def test_online_ems_keeps_min_times_and_starts_less(vehicle, nedc):
     # the plain rule is the paper-setting EMS (its starts now pay their energy: a few decisions move)
     assert abs(plain.engine_starts - paper.engine_starts) <= 5 and paper.start_fuel_g == 0.0
     assert governed.start_fuel_g == pytest.approx(governed.engine_starts * vehicle.start.fuel_g)
+
+
+@pytest.mark.parametrize("vehicle_name, cycle_name", [(None, "wltc_class3b"), ("insight", "nedc"),
+                                                       ("insight", "artemis_motorway_130")])
+def test_online_ems_breaches_min_times_only_where_the_demand_needs_the_engine(vehicle_name, cycle_name):
+    """Closed loop on the plant: every short run the plant counts (``min_time_violations``) is a start the
+    governor was forced into (pure electric could not meet the demand inside min_off_s), none chosen."""
+    from hev_ems_ros.core.cycles import load_cycle
+    from hev_ems_ros.core.online_eval import simulate_online
+    from hev_ems_ros.core.plant import engine_runs
+    from hev_ems_ros.core.strategies.adaptive import OnlineEms
+
+    veh = load_vehicle(vehicle_name)
+    demand = compute_demand(load_cycle(cycle_name), veh)
+    ems = OnlineEms(veh)
+    score, result, _ = simulate_online(veh, demand, ems, 0.5)
+    assert score.min_time_violations == ems.governor.forced_breaches
+    assert ems.governor.starts == score.engine_starts
+    st = veh.engine.start
+    runs = engine_runs(result.engine_on, demand.dt_s)
+    assert all(dur >= st.min_on_s - 1e-9 for on, _, _, dur in runs[:-1] if on)  # on-runs: never cut short
+    for i, (on, first, n, dur) in enumerate(runs[1:-1], 1):
+        if not on and dur < st.min_off_s - 1e-9:  # a short off-run ends in a step pure electric could not do
+            k = first + n
+            assert demand.shaft_torque_nm[k] > 0.0
 
 
 def test_check_reports_starts_with_and_without_start_cost():

@@ -127,9 +127,12 @@ PARAMETERS: dict[str, ParamSpec] = {
     "engine_onoff": ParamSpec(True, "allow the engine to stop (false: always on, the paper's case 1)", None),
     "start_governor": ParamSpec(True, ("with the vehicle's start model: switch the engine by the start cost and keep "
                                        "the min on/off times (start_governor.py; false: the plain PMP rule)"), None),
-    "start_cost_factor": ParamSpec(0.5, ("start when the Hamiltonian lost by staying off, accumulated, reaches this "
+    "governed_time_constant_s": ParamSpec(120.0, ("time_constant_s while the start governor decides the engine "
+                                                  "state (a start model, engine_onoff and start_governor); 0: "
+                                                  "time_constant_s"), (0.0, 1e6)),
+    "start_cost_factor": ParamSpec(0.35, ("start when the Hamiltonian lost by staying off, accumulated, reaches this "
                                          "times the start cost H_f fuel_g + s electric_energy_j"), (0.0, 100.0)),
-    "stop_cost_factor": ParamSpec(1.0, ("stop when the Hamiltonian lost by staying on, accumulated, reaches this "
+    "stop_cost_factor": ParamSpec(0.75, ("stop when the Hamiltonian lost by staying on, accumulated, reaches this "
                                         "times the start cost"), (0.0, 100.0)),
     "braking_stop_cost_factor": ParamSpec(0.5, ("stop_cost_factor while the vehicle brakes (a braking phase usually "
                                                 "leads to low demand or a stop)"), (0.0, 100.0)),
@@ -398,7 +401,13 @@ class OnlineEms:
         self.s_min = float(p["s_min_rel"]) * self.s0
         self.s_max = float(p["s_max_rel"]) * self.s0
         self.s_fixed = float(p["s_fixed"]) or self.s0
-        tau = float(p["time_constant_s"])
+        self.onoff = bool(p["engine_onoff"])
+        self.use_governor = bool(p["start_governor"])
+        governed = self.governor is not None and self.onoff and self.use_governor
+        # with the start governor the loop is slower: every swing of s that flips H_on / H_off costs a start
+        tau = float(p["governed_time_constant_s"] if governed and p["governed_time_constant_s"] > 0.0
+                    else p["time_constant_s"])
+        self.time_constant_s = tau
         e_j, g_nom = self.tuning.energy_j, self.tuning.sensitivity_w
         self.kp = e_j / (g_nom * tau)  # nominal gain (the trips' mean G)
         ti = float(p["integral_time_s"])
@@ -413,10 +422,8 @@ class OnlineEms:
         self.band = float(p["guard_band_soe"])
         self.guard_gain = float(p["guard_gain"])
         self.margin = float(p["battery_margin"])
-        self.onoff = bool(p["engine_onoff"])
         self.fallback_rel = float(p["fallback_charge_rel"])
         self.regen_gain = float(p["regen_anticipation"])
-        self.use_governor = bool(p["start_governor"])
         if self.governor is not None:
             self.governor.configure(float(p["start_cost_factor"]), float(p["stop_cost_factor"]),
                                     float(p["braking_stop_cost_factor"]), bool(p["stop_at_standstill"]),

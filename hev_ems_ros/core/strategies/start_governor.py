@@ -183,15 +183,13 @@ class StartGovernor:
             self._par[P_START_FUEL_J] = self.lhv * st.fuel_g
             self._par[P_START_ELECTRIC_J] = st.electric_energy_j
             self._par[P_MIN_ON_S], self._par[P_MIN_OFF_S] = st.min_on_s, st.min_off_s
-        self.configure()
         self._state = np.zeros(ST_SIZE)
         self._out = np.zeros(ST_SIZE)
         self.reset()
 
-    def configure(self, start_factor: float = 0.5, stop_factor: float = 1.0, braking_stop_factor: float = 0.5,
-                  stop_at_standstill: bool = True, stop_headroom: float = 0.0, stop_reserve_accel_mps2: float = 0.0
-                  ) -> None:
-        """The switching rule's parameters (docs/ONLINE_EMS.md; the EMS passes its ROS parameters)."""
+    def configure(self, start_factor: float, stop_factor: float, braking_stop_factor: float,
+                  stop_at_standstill: bool, stop_headroom: float, stop_reserve_accel_mps2: float) -> None:
+        """The switching rule's parameters (the EMS passes its own: ``adaptive.PARAMETERS``, docs/ONLINE_EMS.md)."""
         p = self._par
         p[P_START_FACTOR], p[P_STOP_FACTOR], p[P_BRAKING_FACTOR] = start_factor, stop_factor, braking_stop_factor
         p[P_STOP_AT_STANDSTILL] = 1.0 if stop_at_standstill else 0.0
