@@ -47,7 +47,7 @@ hev_ems:
     # time_constant_s while the start governor decides the engine state (a start model, engine_onoff and start_governor); 0: time_constant_s [0.0, 1000000.0]
     governed_time_constant_s: 120.0
     # start when the Hamiltonian lost by staying off, accumulated, reaches this times the start cost H_f fuel_g + s electric_energy_j [0.0, 100.0]
-    start_cost_factor: 0.35
+    start_cost_factor: 0.5
     # stop when the Hamiltonian lost by staying on, accumulated, reaches this times the start cost [0.0, 100.0]
     stop_cost_factor: 0.75
     # stop_cost_factor while the vehicle brakes (a braking phase usually leads to low demand or a stop) [0.0, 100.0]
@@ -56,5 +56,13 @@ hev_ems:
     stop_headroom: 0.0
     # no stop while pure electric gives less than (1 + stop_headroom) times the shaft torque that holds the current speed while accelerating at this, m/s^2 (0 with stop_headroom 0: no such check) [0.0, 5.0]
     stop_reserve_accel_mps2: 0.0
+    # also start when the present Hamiltonian advantage of the engine on times the expected on-run length (the moving average of the on-runs so far) reaches this times the start cost (0: off) [0.0, 100.0]
+    amortised_start_factor: 2.0
+    # amortised_start_factor for stops [0.0, 100.0]
+    amortised_stop_factor: 0.0
+    # expected on and off run length before the first runs, s [0.0, 10000.0]
+    expected_run_prior_s: 10.0
+    # weight of each new run in the moving average of the run lengths [0.0, 1.0]
+    expected_run_weight: 0.25
     # stop the engine as soon as the vehicle stands (min on time kept), not after the accumulated idle fuel reaches the start cost
     stop_at_standstill: true

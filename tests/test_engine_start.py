@@ -336,7 +336,8 @@ def _governor(vehicle, **params):
 
     g = StartGovernor(vehicle, ScalarPmpRule(fit_convex_model(vehicle), vehicle))
     g.configure(**{"start_factor": 1.0, "stop_factor": 1.0, "braking_stop_factor": 0.5, "stop_at_standstill": True,
-                   "stop_headroom": 0.0, "stop_reserve_accel_mps2": 0.0, **params})
+                   "stop_headroom": 0.0, "stop_reserve_accel_mps2": 0.0, "amortised_start_factor": 0.0,
+                   "amortised_stop_factor": 0.0, "run_prior_s": 10.0, "run_weight": 0.25, **params})
     return g
 
 
@@ -386,6 +387,36 @@ def test_governor_starts_when_the_lost_hamiltonian_reaches_the_start_cost(vehicl
     g6 = _governor(veh)
     g6.set_state(False, 0.0)
     assert [g6.switch_step(0.0, 1e9, True, s, 1.0) for _ in range(3)] == [False, False, True]
+
+
+def test_governor_amortised_start_and_run_lengths(vehicle):
+    """Amortised start: (H_off - H_on) x the expected on-run >= f C starts at once; the expected runs are
+    moving averages of the runs so far (prior 10 s, weight 0.25), by hand."""
+    st = EngineStart(fuel_g=0.1, electric_energy_j=1000.0, min_on_s=3.0, min_off_s=2.0)
+    veh = _with_start(vehicle, st)
+    s = 2.0
+    cost = veh.engine.fuel_lhv_j_per_g * 0.1 + s * 1000.0
+    g = _governor(veh, start_factor=100.0, amortised_start_factor=2.0)  # the accumulator alone never starts
+    g.reset()
+    g.set_state(False, 5.0)
+    adv = 2.0 * cost / 10.0  # advantage x prior 10 s = 2 C exactly
+    assert g.switch_step(0.0, 0.99 * adv, True, s, 1.0) is False
+    assert g.switch_step(0.0, 1.01 * adv, True, s, 1.0) is True
+    # the 6 s off-run that just ended moved the off average: 10 + 0.25 (6 - 10) = 9 s; on stays at its prior
+    assert g._state[5] == pytest.approx(10.0) and g._state[6] == pytest.approx(9.0)
+    # stay on 4 steps (min on 3 s), then a stop: the on average becomes 10 + 0.25 (4 - 10) = 8.5 s
+    g.configure(start_factor=100.0, stop_factor=0.0, braking_stop_factor=0.0, stop_at_standstill=True,
+                stop_headroom=0.0, stop_reserve_accel_mps2=0.0, amortised_start_factor=2.0,
+                amortised_stop_factor=0.0, run_prior_s=10.0, run_weight=0.25)
+    seq = [g.switch_step(1.0, 0.0, True, s, 1.0) for _ in range(3)]
+    assert seq == [True, True, False] and g._state[5] == pytest.approx(10.0 + 0.25 * (3.0 - 10.0))
+    # with a shorter expected on-run the same advantage no longer starts at once
+    g.set_state(False, 5.0)
+    assert g.switch_step(0.0, 1.01 * adv, True, s, 1.0) is False
+    # off (the rule alone, factor 0) the amortised test is not used
+    g0 = _governor(veh, start_factor=100.0)
+    g0.set_state(False, 5.0)
+    assert g0.switch_step(0.0, 1e5, True, s, 1.0) is False  # 100 kJ < 100 C; 1 MJ over 10 s >= 2 C
 
 
 def test_governor_stop_reserve(vehicle):
@@ -462,7 +493,7 @@ def test_online_ems_breaches_min_times_only_where_the_demand_needs_the_engine(ve
     st = veh.engine.start
     runs = engine_runs(result.engine_on, demand.dt_s)
     assert all(dur >= st.min_on_s - 1e-9 for on, _, _, dur in runs[:-1] if on)  # on-runs: never cut short
-    for i, (on, first, n, dur) in enumerate(runs[1:-1], 1):
+    for on, first, n, dur in runs[1:-1]:
         if not on and dur < st.min_off_s - 1e-9:  # a short off-run ends in a step pure electric could not do
             k = first + n
             assert demand.shaft_torque_nm[k] > 0.0

@@ -183,7 +183,8 @@ def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5
 
 
 HEADER = (f"{'vehicle':20s} {'cycle':22s} {'seen':4s} {'gap%':>6s} {'pmp%':>6s} {'soeN':>6s} {'soe_min':>7s} "
-          f"{'soe_max':>7s} {'s range':>13s} {'unmet':>5s} {'sat':>4s} {'p99us':>6s} {'starts':>6s} {'DP':>4s} {'brk':>3s} {'forc':>4s} ok")
+          f"{'soe_max':>7s} {'s range':>13s} {'unmet':>5s} {'sat':>4s} {'p99us':>6s} {'starts':>6s} {'DP':>4s} "
+          f"{'brk':>3s} {'forc':>4s} ok")
 
 
 def format_row(r: dict) -> str:

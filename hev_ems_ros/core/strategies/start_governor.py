@@ -14,6 +14,12 @@ causal rule can guarantee (it never pays more than twice what hindsight would fo
   idle fuel power): accumulate B += (H_on - H_off) dt; stop when B >= ``stop_cost_factor`` x C (a stop
   commits to a later start; ``braking_stop_cost_factor`` while braking).
 - The accumulator restarts from 0 whenever the other state is the better one again (the evidence is gone).
+- Amortised over the expected run: also start when the present advantage of the engine on times the
+  expected length of an on-run reaches ``amortised_start_factor`` x C, (H_off - H_on) T_on >= f C (and
+  likewise for stops with ``amortised_stop_factor`` and T_off; default off). T_on / T_off are moving
+  averages of the on / off runs so far (weight ``expected_run_weight`` per run, ``expected_run_prior_s``
+  before the first): a strong advantage (a hard acceleration) starts the engine at once instead of after
+  the accumulator has filled, a marginal one still has to accumulate.
 - Min times are hard constraints: after a start the engine stays on ``min_on_s``, after a stop it stays
   off ``min_off_s`` (the off-run before the first start is exempt). The one exception is a demand that
   pure electric cannot meet inside ``min_off_s``: the engine starts (the plant counts the short off-run
@@ -44,12 +50,13 @@ from .pmp import OneStepDecision, ScalarPmpRule
 MIN_TIME_TOLERANCE_S = 1e-9
 
 # state vector of the switching rule (float64)
-ST_ON, ST_RUN_S, ST_ACC_J, ST_STARTS, ST_FORCED = range(5)
-ST_SIZE = 5
+ST_ON, ST_RUN_S, ST_ACC_J, ST_STARTS, ST_FORCED, ST_RUN_ON_S, ST_RUN_OFF_S = range(7)
+ST_SIZE = 7
 # parameter vector
 (P_START_FACTOR, P_STOP_FACTOR, P_BRAKING_FACTOR, P_STOP_AT_STANDSTILL, P_HEADROOM, P_RESERVE_ACCEL,
- P_START_FUEL_J, P_START_ELECTRIC_J, P_MIN_ON_S, P_MIN_OFF_S, P_HAS_START) = range(11)
-PAR_SIZE = 11
+ P_START_FUEL_J, P_START_ELECTRIC_J, P_MIN_ON_S, P_MIN_OFF_S, P_HAS_START, P_AMORTISED_START, P_RUN_PRIOR_S,
+ P_RUN_WEIGHT, P_AMORTISED_STOP) = range(15)
+PAR_SIZE = 15
 # road vector: mass kg, rolling force N (m g c_rr), drag coefficient 0.5 rho A c_d (N s^2/m^2), wheel radius m
 R_MASS, R_ROLL, R_DRAG, R_WHEEL = range(4)
 
@@ -98,7 +105,8 @@ def switch(state, out, par, h_on, h_off, off_ok, cost_j, dt, braking, standstill
             gain = h_on - h_off
             acc = acc + gain * dt if gain > 0.0 else 0.0
             factor = par[P_BRAKING_FACTOR] if braking else par[P_STOP_FACTOR]
-            want = not acc >= factor * cost_j
+            amortised = par[P_AMORTISED_STOP] > 0.0 and gain * state[ST_RUN_OFF_S] >= par[P_AMORTISED_STOP] * cost_j
+            want = not (acc >= factor * cost_j or amortised)
     else:
         if not off_ok:
             want = True
@@ -110,8 +118,12 @@ def switch(state, out, par, h_on, h_off, off_ok, cost_j, dt, braking, standstill
         else:
             gain = h_off - h_on
             acc = acc + gain * dt if gain > 0.0 else 0.0
-            want = acc >= par[P_START_FACTOR] * cost_j
+            amortised = par[P_AMORTISED_START] > 0.0 and gain * state[ST_RUN_ON_S] >= par[P_AMORTISED_START] * cost_j
+            want = acc >= par[P_START_FACTOR] * cost_j or amortised
     if want != was_on:
+        if math.isfinite(run_s):  # the expected run lengths: moving averages of the runs so far
+            j = ST_RUN_ON_S if was_on else ST_RUN_OFF_S
+            out[j] += par[P_RUN_WEIGHT] * (run_s - out[j])
         if want:
             out[ST_STARTS] += 1.0
         out[ST_ON] = 1.0 if want else 0.0
@@ -188,16 +200,21 @@ class StartGovernor:
         self.reset()
 
     def configure(self, start_factor: float, stop_factor: float, braking_stop_factor: float,
-                  stop_at_standstill: bool, stop_headroom: float, stop_reserve_accel_mps2: float) -> None:
+                  stop_at_standstill: bool, stop_headroom: float, stop_reserve_accel_mps2: float,
+                  amortised_start_factor: float, amortised_stop_factor: float, run_prior_s: float,
+                  run_weight: float) -> None:
         """The switching rule's parameters (the EMS passes its own: ``adaptive.PARAMETERS``, docs/ONLINE_EMS.md)."""
         p = self._par
         p[P_START_FACTOR], p[P_STOP_FACTOR], p[P_BRAKING_FACTOR] = start_factor, stop_factor, braking_stop_factor
         p[P_STOP_AT_STANDSTILL] = 1.0 if stop_at_standstill else 0.0
         p[P_HEADROOM], p[P_RESERVE_ACCEL] = stop_headroom, stop_reserve_accel_mps2
+        p[P_AMORTISED_START], p[P_AMORTISED_STOP] = amortised_start_factor, amortised_stop_factor
+        p[P_RUN_PRIOR_S], p[P_RUN_WEIGHT] = run_prior_s, run_weight
 
     def reset(self) -> None:
         self._state[:] = 0.0
         self._state[ST_RUN_S] = math.inf  # the off-run before the first start is exempt
+        self._state[ST_RUN_ON_S] = self._state[ST_RUN_OFF_S] = self._par[P_RUN_PRIOR_S]
         self._out[:] = self._state
 
     # -- the state ---------------------------------------------------------------------------------
@@ -266,6 +283,9 @@ class StartGovernor:
         """Record this step's engine state (decisions made without the governor: fallback, plan)."""
         st = self._state
         if bool(on) != bool(st[ST_ON]):
+            if math.isfinite(st[ST_RUN_S]):  # the run that ends, into its moving average (as ``switch``)
+                j = ST_RUN_ON_S if st[ST_ON] else ST_RUN_OFF_S
+                st[j] += self._par[P_RUN_WEIGHT] * (st[ST_RUN_S] - st[j])
             if on:
                 st[ST_STARTS] += 1.0
             st[ST_ON] = 1.0 if on else 0.0
