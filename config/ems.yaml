@@ -51,15 +51,13 @@ hev_ems:
     # stop when the Hamiltonian lost by staying on, accumulated, reaches this times the start cost [0.0, 100.0]
     stop_cost_factor: 0.75
     # stop_cost_factor while the vehicle brakes (a braking phase usually leads to low demand or a stop) [0.0, 100.0]
-    braking_stop_cost_factor: 0.5
+    braking_stop_cost_factor: 0.25
     # no stop while pure electric (machine and battery limits) gives less than (1 + this) times the shaft torque that holds the current speed (accelerating at stop_reserve_accel_mps2; both 0: no such check) [0.0, 100.0]
     stop_headroom: 0.0
     # no stop while pure electric gives less than (1 + stop_headroom) times the shaft torque that holds the current speed while accelerating at this, m/s^2 (0 with stop_headroom 0: no such check) [0.0, 5.0]
     stop_reserve_accel_mps2: 0.0
     # also start when the present Hamiltonian advantage of the engine on times the expected on-run length (the moving average of the on-runs so far) reaches this times the start cost (0: off) [0.0, 100.0]
     amortised_start_factor: 2.0
-    # amortised_start_factor for stops [0.0, 100.0]
-    amortised_stop_factor: 0.0
     # expected on and off run length before the first runs, s [0.0, 10000.0]
     expected_run_prior_s: 10.0
     # weight of each new run in the moving average of the run lengths [0.0, 1.0]

@@ -337,7 +337,7 @@ def _governor(vehicle, **params):
     g = StartGovernor(vehicle, ScalarPmpRule(fit_convex_model(vehicle), vehicle))
     g.configure(**{"start_factor": 1.0, "stop_factor": 1.0, "braking_stop_factor": 0.5, "stop_at_standstill": True,
                    "stop_headroom": 0.0, "stop_reserve_accel_mps2": 0.0, "amortised_start_factor": 0.0,
-                   "amortised_stop_factor": 0.0, "run_prior_s": 10.0, "run_weight": 0.25, **params})
+                   "run_prior_s": 10.0, "run_weight": 0.25, **params})
     return g
 
 
@@ -406,8 +406,8 @@ def test_governor_amortised_start_and_run_lengths(vehicle):
     assert g._state[5] == pytest.approx(10.0) and g._state[6] == pytest.approx(9.0)
     # stay on 4 steps (min on 3 s), then a stop: the on average becomes 10 + 0.25 (4 - 10) = 8.5 s
     g.configure(start_factor=100.0, stop_factor=0.0, braking_stop_factor=0.0, stop_at_standstill=True,
-                stop_headroom=0.0, stop_reserve_accel_mps2=0.0, amortised_start_factor=2.0,
-                amortised_stop_factor=0.0, run_prior_s=10.0, run_weight=0.25)
+                stop_headroom=0.0, stop_reserve_accel_mps2=0.0, amortised_start_factor=2.0, run_prior_s=10.0,
+                run_weight=0.25)
     seq = [g.switch_step(1.0, 0.0, True, s, 1.0) for _ in range(3)]
     assert seq == [True, True, False] and g._state[5] == pytest.approx(10.0 + 0.25 * (3.0 - 10.0))
     # with a shorter expected on-run the same advantage no longer starts at once

@@ -134,7 +134,7 @@ PARAMETERS: dict[str, ParamSpec] = {
                                          "times the start cost H_f fuel_g + s electric_energy_j"), (0.0, 100.0)),
     "stop_cost_factor": ParamSpec(0.75, ("stop when the Hamiltonian lost by staying on, accumulated, reaches this "
                                         "times the start cost"), (0.0, 100.0)),
-    "braking_stop_cost_factor": ParamSpec(0.5, ("stop_cost_factor while the vehicle brakes (a braking phase usually "
+    "braking_stop_cost_factor": ParamSpec(0.25, ("stop_cost_factor while the vehicle brakes (a braking phase usually "
                                                 "leads to low demand or a stop)"), (0.0, 100.0)),
     "stop_headroom": ParamSpec(0.0, ("no stop while pure electric (machine and battery limits) gives less than "
                                      "(1 + this) times the shaft torque that holds the current speed (accelerating "
@@ -146,7 +146,6 @@ PARAMETERS: dict[str, ParamSpec] = {
     "amortised_start_factor": ParamSpec(2.0, ("also start when the present Hamiltonian advantage of the engine on "
                                               "times the expected on-run length (the moving average of the on-runs "
                                               "so far) reaches this times the start cost (0: off)"), (0.0, 100.0)),
-    "amortised_stop_factor": ParamSpec(0.0, "amortised_start_factor for stops", (0.0, 100.0)),
     "expected_run_prior_s": ParamSpec(10.0, "expected on and off run length before the first runs, s", (0.0, 1e4)),
     "expected_run_weight": ParamSpec(0.25, "weight of each new run in the moving average of the run lengths",
                                      (0.0, 1.0)),
@@ -435,8 +434,8 @@ class OnlineEms:
             self.governor.configure(float(p["start_cost_factor"]), float(p["stop_cost_factor"]),
                                     float(p["braking_stop_cost_factor"]), bool(p["stop_at_standstill"]),
                                     float(p["stop_headroom"]), float(p["stop_reserve_accel_mps2"]),
-                                    float(p["amortised_start_factor"]), float(p["amortised_stop_factor"]),
-                                    float(p["expected_run_prior_s"]), float(p["expected_run_weight"]))
+                                    float(p["amortised_start_factor"]), float(p["expected_run_prior_s"]),
+                                    float(p["expected_run_weight"]))
         if hasattr(self, "integral"):  # keep the integral inside the (possibly new) bounds
             span = self.s_max - self.s_min
             self.integral = min(max(self.integral, -span), span)

@@ -15,11 +15,12 @@ causal rule can guarantee (it never pays more than twice what hindsight would fo
   commits to a later start; ``braking_stop_cost_factor`` while braking).
 - The accumulator restarts from 0 whenever the other state is the better one again (the evidence is gone).
 - Amortised over the expected run: also start when the present advantage of the engine on times the
-  expected length of an on-run reaches ``amortised_start_factor`` x C, (H_off - H_on) T_on >= f C (and
-  likewise for stops with ``amortised_stop_factor`` and T_off; default off). T_on / T_off are moving
-  averages of the on / off runs so far (weight ``expected_run_weight`` per run, ``expected_run_prior_s``
-  before the first): a strong advantage (a hard acceleration) starts the engine at once instead of after
-  the accumulator has filled, a marginal one still has to accumulate.
+  expected length of an on-run reaches ``amortised_start_factor`` x C, (H_off - H_on) T_on >= f C.
+  T_on is the moving average of the on-runs so far (weight ``expected_run_weight`` per run,
+  ``expected_run_prior_s`` before the first; the off-runs' average is kept alongside): a strong advantage
+  (a hard acceleration) starts the engine at once instead of after the accumulator has filled, a
+  marginal one still has to accumulate. (The same for stops, with the expected off-run, was measured
+  and not adopted: docs/ONLINE_EMS.md.)
 - Min times are hard constraints: after a start the engine stays on ``min_on_s``, after a stop it stays
   off ``min_off_s`` (the off-run before the first start is exempt). The one exception is a demand that
   pure electric cannot meet inside ``min_off_s``: the engine starts (the plant counts the short off-run
@@ -55,8 +56,8 @@ ST_SIZE = 7
 # parameter vector
 (P_START_FACTOR, P_STOP_FACTOR, P_BRAKING_FACTOR, P_STOP_AT_STANDSTILL, P_HEADROOM, P_RESERVE_ACCEL,
  P_START_FUEL_J, P_START_ELECTRIC_J, P_MIN_ON_S, P_MIN_OFF_S, P_HAS_START, P_AMORTISED_START, P_RUN_PRIOR_S,
- P_RUN_WEIGHT, P_AMORTISED_STOP) = range(15)
-PAR_SIZE = 15
+ P_RUN_WEIGHT) = range(14)
+PAR_SIZE = 14
 # road vector: mass kg, rolling force N (m g c_rr), drag coefficient 0.5 rho A c_d (N s^2/m^2), wheel radius m
 R_MASS, R_ROLL, R_DRAG, R_WHEEL = range(4)
 
@@ -105,8 +106,7 @@ def switch(state, out, par, h_on, h_off, off_ok, cost_j, dt, braking, standstill
             gain = h_on - h_off
             acc = acc + gain * dt if gain > 0.0 else 0.0
             factor = par[P_BRAKING_FACTOR] if braking else par[P_STOP_FACTOR]
-            amortised = par[P_AMORTISED_STOP] > 0.0 and gain * state[ST_RUN_OFF_S] >= par[P_AMORTISED_STOP] * cost_j
-            want = not (acc >= factor * cost_j or amortised)
+            want = not acc >= factor * cost_j
     else:
         if not off_ok:
             want = True
@@ -201,15 +201,13 @@ class StartGovernor:
 
     def configure(self, start_factor: float, stop_factor: float, braking_stop_factor: float,
                   stop_at_standstill: bool, stop_headroom: float, stop_reserve_accel_mps2: float,
-                  amortised_start_factor: float, amortised_stop_factor: float, run_prior_s: float,
-                  run_weight: float) -> None:
+                  amortised_start_factor: float, run_prior_s: float, run_weight: float) -> None:
         """The switching rule's parameters (the EMS passes its own: ``adaptive.PARAMETERS``, docs/ONLINE_EMS.md)."""
         p = self._par
         p[P_START_FACTOR], p[P_STOP_FACTOR], p[P_BRAKING_FACTOR] = start_factor, stop_factor, braking_stop_factor
         p[P_STOP_AT_STANDSTILL] = 1.0 if stop_at_standstill else 0.0
         p[P_HEADROOM], p[P_RESERVE_ACCEL] = stop_headroom, stop_reserve_accel_mps2
-        p[P_AMORTISED_START], p[P_AMORTISED_STOP] = amortised_start_factor, amortised_stop_factor
-        p[P_RUN_PRIOR_S], p[P_RUN_WEIGHT] = run_prior_s, run_weight
+        p[P_AMORTISED_START], p[P_RUN_PRIOR_S], p[P_RUN_WEIGHT] = amortised_start_factor, run_prior_s, run_weight
 
     def reset(self) -> None:
         self._state[:] = 0.0
