@@ -522,8 +522,8 @@ class OnlineEms:
         self.s = s
         window = battery_power_window(self._pack, soe_f, dt_s, self.margin)
         p_lo, p_hi = window.p_lo_w, window.p_hi_w
-        governed = gov is not None and self.onoff and self.use_governor  # start cost and min times
-        d = (gov.decide(w, t, gear, s, (p_lo, p_hi), dt_s) if governed
+        governor = gov if self.onoff and self.use_governor else None  # start cost and min times
+        d = (governor.decide(w, t, gear, s, (p_lo, p_hi), dt_s) if governor is not None
              else self.rule.decide_step(w, t, gear, s, self.onoff, (p_lo, p_hi)))
         # the rule's P_e fit may underestimate P_e: near a limit check the true machine map, tighten once if needed
         p_fit = d.battery_power_fit_w
@@ -533,10 +533,10 @@ class OnlineEms:
             if not pl <= p_true <= ph:
                 err = p_true - p_fit
                 p_lo, p_hi = min(p_lo - min(err, 0.0), 0.0), max(p_hi - max(err, 0.0), 0.0)
-                d = (gov.decide(w, t, gear, s, (p_lo, p_hi), dt_s) if governed
+                d = (governor.decide(w, t, gear, s, (p_lo, p_hi), dt_s) if governor is not None
                      else self.rule.decide_step(w, t, gear, s, self.onoff, (p_lo, p_hi)))
-        if governed:
-            gov.accept()  # the governor's state after this step (start_governor.py)
+        if governor is not None:
+            governor.accept()  # the governor's state after this step (start_governor.py)
         elif gov is not None:
             gov.commit(bool(d.engine_on), dt_s)
         return Decision(d.engine_on, d.engine_torque_nm, d.motor_torque_nm, d.brake_torque_nm, float(s),
