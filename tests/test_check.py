@@ -125,7 +125,7 @@ def test_replay_notices_a_different_strategy(reference, tmp_path):
 
     class Stiffer(OnlineEms):
         def __init__(self, vehicle, mode="adaptive", params=None, plan=None):
-            super().__init__(vehicle, mode, {**(params or {}), "time_constant_s": 20.0}, plan)
+            super().__init__(vehicle, mode, {**(params or {}), "governed_time_constant_s": 20.0}, plan)
 
     r = replay_bag(reference, core_factory=Stiffer)
     assert not r["reproduced"] and r["max_abs_torque_diff_nm"] > 1e-3 and r["worst_step"] is not None
