@@ -93,7 +93,8 @@ def test_check_and_replay_commands_on_a_folder(stripped, capsys):
     r = json.loads(capsys.readouterr().out)
     assert r["reproduced"] and r["ems_params_from"].startswith("defaults")
     # the EMS parameters a bench ran with are not in the bag: other ones show as differences
-    assert cli.main(["replay", str(stripped), "--vehicle", "default", "--param", "governed_time_constant_s=20", "--json"]) == 0
+    assert cli.main(["replay", str(stripped), "--vehicle", "default", "--param", "governed_time_constant_s=20",
+                     "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert not r["reproduced"] and r["max_abs_torque_diff_nm"] > 1e-3 and r["ems_params_from"] == "options"
     assert cli.main(["replay", str(stripped), "--vehicle", "default", "--param", "nosuch=1"]) == 2
