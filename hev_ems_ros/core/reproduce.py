@@ -202,17 +202,19 @@ def _online_start_section(online_rows: dict[str, list[dict]]) -> list[str]:
     md = ["## Online EMS with start cost vs the start-aware DP, every cycle and vehicle", "",
           "The online EMS with its defaults and the vehicle's start model (the start governor of "
           "`hev_ems_ros/core/strategies/start_governor.py`, docs/ONLINE_EMS.md), against the start-aware DP. "
-          "Targets (issue 10): engine starts <= 1.5 x DP's + 3, no min-time breach, corrected fuel within 3 % "
+          "Targets (issue 10): engine starts <= 1.5 x DP's + 3, no min-time breach but where the demand forced "
+          "it (pure electric could not meet it inside min_off_s: in brackets), corrected fuel within 3 % "
           "of DP, final SoE within 0.02 of the start, SoE window never left.", "",
-          "| vehicle | cycle | gap to DP % | starts | DP starts | start fuel g | min-time breaches | final SoE | "
-          "targets |", "|---|---|---|---|---|---|---|---|---|"]
+          "| vehicle | cycle | gap to DP % | starts | DP starts | start fuel g | min-time breaches (forced) | "
+          "final SoE | targets |", "|---|---|---|---|---|---|---|---|---|"]
     met = total = 0
     for rows in online_rows.values():
         for r in rows:
             total += 1
             met += r["meets_targets"]
             md.append(f"| {r['vehicle']} | {r['cycle']} | {r['gap_pct']:+.2f} | {r['engine_starts']} | "
-                      f"{r['dp_engine_starts']} | {r['start_fuel_g']:.2f} | {r['min_time_violations']} | "
+                      f"{r['dp_engine_starts']} | {r['start_fuel_g']:.2f} | {r['min_time_violations']} "
+                      f"({r.get('forced_min_time_violations', 0)}) | "
                       f"{r['soe_final']:.4f} | {'met' if r['meets_targets'] else 'MISSED'} |")
     md += ["", f"Targets met on {met} of {total} runs.", ""]
     return md
