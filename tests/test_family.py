@@ -15,6 +15,7 @@ import pytest
 from hev_ems_ros.core.cycles import bundled_cycle_names, compute_demand, load_cycle
 from hev_ems_ros.core.offline import OPTIMALITY_TOLERANCE_PCT, solve_offline
 from hev_ems_ros.core.random_cycles import RandomCycleSpec, random_cycle
+from hev_ems_ros.core.strategies.dp import default_n_soe
 from hev_ems_ros.core.vehicle.family import family_definition, family_vehicle, vehicle_family
 
 FAMILY_SEED = 2026
@@ -23,12 +24,17 @@ N_VEHICLES = 20
 
 def dp_margin_pct(vehicle, cycle) -> tuple[float, dict]:
     """(100 (DP - min(others)) / DP, the solve's JSON) for one pair; every method must have run."""
-    run = solve_offline(vehicle, compute_demand(cycle, vehicle), progress=False)
+    # the DP at twice its default SoE grid: the ECMS certificate is within the default grid's error of it
+    # (family vehicle 0 on NEDC with its start model: DP +0.053 % above ECMS at the default 6492 points,
+    # within 0.005 % at 13000), and the test is about the DP's method, not its grid
+    run = solve_offline(vehicle, compute_demand(cycle, vehicle), progress=False,
+                        dp_options={"n_soe": 2 * default_n_soe(vehicle)})
     data = run.to_dict()
     assert not run.errors, run.errors
     dp = run.runs["dp"].score.fuel_corrected_g
     # a method that leaves demand unmet beyond the trace-miss steps delivers less: not a comparison
-    others = [run.runs[m].score.fuel_corrected_g for m in ("pmp", "cvx", "ecms") if run.runs[m].feasible]
+    # and one far from the SoE target is not compared (its linear charge correction is only indicative)
+    others = [run.runs[m].score.fuel_corrected_g for m in ("pmp", "cvx", "ecms") if run.comparable(m)]
     return (100.0 * (dp - min(others)) / dp if others else -np.inf), data
 
 

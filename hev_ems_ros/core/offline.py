@@ -35,6 +35,9 @@ from .vehicle.model import Vehicle
 
 METHODS = ("pmp", "cvx", "ecms", "dp")
 OPTIMALITY_TOLERANCE_PCT = 0.05  # a method below the DP by more than this (corrected) raises the warning
+# The charge correction is linear in SoE_N - SoE_0 at one factor s_ref: trusted to compare with the DP only
+# within this distance of the target (a method further off is reported, not compared; issue 9).
+CORRECTION_TRUSTED_SOE = 0.005
 TRAJECTORY_COLUMNS = ("step", "time_s", "vehicle_speed_mps", "gear", "shaft_speed_radps", "shaft_torque_nm",
                       "engine_on", "engine_torque_nm", "motor_torque_nm", "brake_torque_nm", "fuel_rate_gps",
                       "battery_current_a", "soe")
@@ -96,16 +99,30 @@ class OfflineRun:
         dp = self.runs["dp"].score.fuel_corrected_g
         return 100.0 * (self.runs[method].score.fuel_corrected_g - dp) / dp
 
+    def comparable(self, method: str) -> bool:
+        """The method meets the demand and the vehicle's min times, and ends within CORRECTION_TRUSTED_SOE of
+        the SoE target, so that its corrected fuel can be held against the DP's."""
+        run = self.runs.get(method)
+        return (run is not None and run.feasible
+                and abs(run.score.soe_final - self.soe0) <= CORRECTION_TRUSTED_SOE)
+
     @property
     def optimality_warning(self) -> str | None:
-        """Set when a method that meets the demand beats the DP by more than OPTIMALITY_TOLERANCE_PCT."""
-        beaten = {m: g for m in self.runs if m != "dp" and self.runs[m].feasible
+        """Set when a comparable method (``comparable``) beats the DP by more than OPTIMALITY_TOLERANCE_PCT."""
+        beaten = {m: g for m in self.runs if m != "dp" and self.comparable(m)
                   and (g := self.gap_to_dp_pct(m)) is not None and g < -OPTIMALITY_TOLERANCE_PCT}
         if not beaten:
             return None
         which = ", ".join(f"{m} {g:+.3f} %" for m, g in beaten.items())
         return (f"the DP is beaten after charge correction by more than {OPTIMALITY_TOLERANCE_PCT} % ({which}): "
                 f"it is not the optimum of this plant here")
+
+    def correction_notes(self) -> list[str]:
+        """One note per method that is feasible but too far from the SoE target to be compared with the DP."""
+        return [f"{m} ends at SoE {r.score.soe_final:.4f}, {r.score.soe_final - self.soe0:+.4f} from the target: "
+                f"beyond {CORRECTION_TRUSTED_SOE} the linear charge correction is only indicative, so it is not "
+                f"held against the DP (optimality_warning)"
+                for m, r in self.runs.items() if m != "dp" and r.feasible and not self.comparable(m)]
 
     def to_dict(self) -> dict[str, Any]:
         results = {}
@@ -129,7 +146,7 @@ class OfflineRun:
             "charge_correction": f"fuel_g + s_ref (SoE_0 - SoE_N) E_max / H_f, s_ref = {source}",
             **miss,
             "optimality_warning": self.optimality_warning,
-            "notes": list(self.notes),
+            "notes": list(self.notes) + self.correction_notes(),
             "results": results,
         }
 
