@@ -1,8 +1,8 @@
 """Decision compute time of the online EMS (not a test): p50/p99/max of ``OnlineEms.decide`` over whole cycles.
 
 Run: ``cd /work/main && PYTHONPATH=. .venv/bin/python bench/bench_adaptive.py [--cycles nedc,wltc_class3b]
-[--repeat 5] [--json]``. Target: p99 < 50 us. The decision is the numba-compiled PMP rule
-(``strategies/rule.py``, compiled on first use: the warm-up run is not timed).
+[--repeat 5] [--rule analytical|map] [--json]``. Target: p99 < 50 us. The decision is the numba-compiled PMP rule
+(``strategies/rule.py``, compiled on first use: the warm-up run is not timed); ``--rule map`` the map-exact rule.
 Each cycle is run ``--repeat`` times in closed loop on the plant (``online_eval.simulate_online``); only
 the ``decide`` calls are timed (perf_counter around each), garbage collector left on, as in the node.
 The load average is printed: on a shared machine other
@@ -35,12 +35,13 @@ def main() -> int:
     ap.add_argument("--cycles", default="nedc,wltc_class3b")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--mode", default="adaptive", choices=("adaptive", "fixed"))
+    ap.add_argument("--rule", default="analytical", choices=("analytical", "map"), help="the EMS's decision rule")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     vehicles = [load_vehicle()] + ([load_vehicle(INSIGHT)] if INSIGHT.is_file() else [])
     rows = []
     for vehicle in vehicles:
-        ems = OnlineEms(vehicle, args.mode)
+        ems = OnlineEms(vehicle, args.mode, {"rule": args.rule})
         for cycle in args.cycles.split(","):
             demand = compute_demand(load_cycle(cycle), vehicle)
             simulate_online(vehicle, demand, ems)  # warm-up

@@ -22,8 +22,8 @@ hev_ems:
     time_constant_s: 40.0
     # integral time T_i of the SoE feedback, s (Ki = Kp(v) / T_i); 0: no integral [0.0, 10000000.0]
     integral_time_s: 10000.0
-    # schedule the gain on the vehicle speed, Kp(v) = E_max / (G(v) tau) (false: one gain from the trips' mean G)
-    gain_schedule: true
+    # schedule the gain on the vehicle speed, Kp(v) = E_max / (G(v) tau) (false: one gain from the trips' mean G; the default since issue 11's family tuning, docs/ONLINE_EMS.md)
+    gain_schedule: false
     # lowest G(v) used for the gain, relative to the trips' mean G (caps Kp(v) at 1 / this times the nominal gain) [0.01, 1.0]
     gain_floor_rel: 0.25
     # lower bound of the adapted s, relative to s0 [0.0, 1.0]
@@ -64,3 +64,5 @@ hev_ems:
     expected_run_weight: 0.25
     # stop the engine as soon as the vehicle stands (min on time kept), not after the accumulated idle fuel reaches the start cost
     stop_at_standstill: true
+    # decision rule at the adapted s: analytical (Eq. 28 with the T_lim thresholds on the convex model, the paper's) or map (the same Hamiltonian minimised on the true maps, the ecms method one step at a time; slower)
+    rule: analytical

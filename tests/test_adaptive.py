@@ -106,7 +106,7 @@ def test_s_moves_the_right_way_with_the_soe_error(vehicle, model, tuning):
 
 
 def test_gain_is_scheduled_on_speed(vehicle, model, tuning):
-    ems = make(vehicle, model, tuning)
+    ems = make(vehicle, model, tuning, gain_schedule=True)
     tau, floor = ems.time_constant_s, PARAMETERS["gain_floor_rel"].default
     # at each node Kp(v) = E_max / (G(v) tau), G floored: weak sensitivity (low speed) -> high gain
     for v, g in zip(tuning.gain_speeds_mps, tuning.gain_sensitivity_w):

@@ -27,6 +27,7 @@ def _vehicles():
 
 _CACHE: dict = {}
 FITS = ["two_branch", "quadratic"]  # our default (piecewise) model and the paper's single quadratics
+ANY_PIECES = FITS + ["max4"]  # the closed form per interval holds for any number of pieces (4 fuel, 4 electric)
 
 
 def _setup(name: str, fit: str = "two_branch"):
@@ -77,7 +78,7 @@ def _h_on_grid(v, m, w, t, s, n_grid=20001, losses=False):
     return np.where(ok, h, np.inf), te, ok
 
 
-@pytest.mark.parametrize("fit", FITS)
+@pytest.mark.parametrize("fit", ANY_PIECES)
 @pytest.mark.parametrize("losses", [False, True], ids=["lossless", "battery_losses"])
 @pytest.mark.parametrize("name", _vehicles())
 def test_clipped_eq28_minimises_h_on_over_a_grid(name, losses, fit):
@@ -285,7 +286,7 @@ def test_unreachable_target_and_bracket_edge_raise_clear_errors(monkeypatch):
         pmp.solve_pmp(v, d, model=m, soe_target=top, engine_onoff=False, respect_plant_battery=False)
 
 
-@pytest.mark.parametrize("fit", FITS)
+@pytest.mark.parametrize("fit", ANY_PIECES)
 @pytest.mark.parametrize("use_vehicle", [True, False], ids=["vehicle_limits", "model_limits"])
 @pytest.mark.parametrize("name", _vehicles())
 def test_scalar_rule_equals_vectorised(name, use_vehicle, fit):

@@ -38,6 +38,10 @@ it stays convex and the convex program stays a convex program (one cone per piec
   (least squares of the max over the whole range; the single quadratic when that is better). Maps
   with a full-load enrichment knee (the Insight: linear to ~70 % load, then steep) are far from one
   parabola. ``"quadratic"``: the paper's Eq. 25.
+- ``"max3"`` / ``"max4"`` (both fits): the max of K = 3 / 4 convex quadratics, least squares of the max
+  (``piecewise_fit.fit_max_of_k_quadratics``); electric: K pieces in all over [T_min, T_max], the two
+  next to T_e = 0 through the origin. Measured against the two branches (tools/convex_pieces_gap.py,
+  docs/CONVEX_MODEL_GAP.md "K pieces"): not adopted, the commands' ``--fit`` does not offer them.
 
 Default: "two_branch" for both (``DEFAULT_FUEL_FIT`` / ``DEFAULT_ELECTRIC_FIT``): it cuts the gap to DP
 on every measured case (the doc above). ``a0..b2`` are ALWAYS the paper's single quadratics (Eq. 25-26,
@@ -67,6 +71,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .errors import UserError
+from .piecewise_fit import fit_max_of_k_quadratics
 from .vehicle.model import RPM, Vehicle
 
 COEFFICIENT_NAMES = ("a0", "a1", "a2", "b0", "b1", "b2")
@@ -388,7 +393,13 @@ def _machine_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[n
     return torques, power
 
 
-FITS = ("quadratic", "two_branch")
+FITS = ("quadratic", "two_branch")  # the fits of the commands (``hev-ems fit/solve --fit``)
+# "maxK": max of K convex quadratics by least squares (piecewise_fit.py); electric: K pieces in all, the two
+# next to T_e = 0 through the origin. Measured, not adopted (docs/CONVEX_MODEL_GAP.md, "K pieces";
+# tools/convex_pieces_gap.py); ``fit_convex_model`` takes them, the commands do not.
+K_PIECE_FITS = ("max3", "max4")
+ALL_FITS = FITS + K_PIECE_FITS
+PIECES_OF_FIT = {"quadratic": 1, "two_branch": 2, "max3": 3, "max4": 4}
 DEFAULT_FUEL_FIT = "two_branch"  # better than the paper's "quadratic" on every case measured: docs/CONVEX_MODEL_GAP.md
 DEFAULT_ELECTRIC_FIT = "two_branch"
 
@@ -417,21 +428,31 @@ def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100
     if int(n_speeds) < 2 or int(n_torques) < 3:
         raise UserError(f"need n_speeds >= 2 and n_torques >= 3, got {n_speeds} and {n_torques}")
     for name, value in (("fuel_fit", fuel_fit), ("electric_fit", electric_fit)):
-        if value not in FITS:
-            raise UserError(f"{name} must be one of {', '.join(FITS)}, got {value!r}")
+        if value not in ALL_FITS:
+            raise UserError(f"{name} must be one of {', '.join(ALL_FITS)}, got {value!r}")
     w = speed_grid(vehicle, int(n_speeds))
     _, t_eng, p_fuel = _engine_samples(vehicle, w, int(n_torques))
     t_mach, p_elec = _machine_samples(vehicle, w, int(n_torques))
     a = fit_quadratic_nonneg(t_eng, p_fuel)
     b = fit_quadratic_nonneg(t_mach, p_elec)
-    fuel_pieces = fit_max_of_two_quadratics(t_eng, p_fuel) if fuel_fit == "two_branch" else a[None]
+    if fuel_fit == "two_branch":
+        fuel_pieces = fit_max_of_two_quadratics(t_eng, p_fuel)
+    elif fuel_fit == "quadratic":
+        fuel_pieces = a[None]
+    else:
+        fuel_pieces = fit_max_of_k_quadratics(t_eng, p_fuel, PIECES_OF_FIT[fuel_fit])
     if electric_fit == "two_branch":
         t_gen, p_gen, t_mot, p_mot = _branch_samples(vehicle, w, int(n_torques))
         gen, mot = _uncross(fit_quadratic_origin_nonneg(t_gen, p_gen), fit_quadratic_origin_nonneg(t_mot, p_mot),
                             t_gen, p_gen, t_mot, p_mot)
         electric_pieces = np.stack([gen, mot])
-    else:
+    elif electric_fit == "quadratic":
         electric_pieces = b[None]
+    else:
+        t_gen, p_gen, t_mot, p_mot = _branch_samples(vehicle, w, int(n_torques))
+        electric_pieces = fit_max_of_k_quadratics(np.concatenate([t_gen, t_mot[:, 1:]], axis=1),
+                                                  np.concatenate([p_gen, p_mot[:, 1:]], axis=1),
+                                                  PIECES_OF_FIT[electric_fit], zero_index=t_gen.shape[1] - 1)
     bat = vehicle.battery
     i_min, i_max = bat.current_limits_a(soe_ref)
     return ConvexModel(
@@ -543,7 +564,7 @@ def model_or_fit(vehicle: Vehicle, model: ConvexModel | None) -> tuple[ConvexMod
     return model, time.perf_counter() - t0
 
 
-__all__ = ["COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "FITS", "ConvexModel", "FitReport",
-           "model_or_fit",
-           "fit_convex_model", "fit_max_of_two_quadratics", "fit_quadratic_nonneg", "fit_quadratic_origin_nonneg",
-           "fit_report", "max_of_pieces", "paper_quadratic_model", "piece_crossings_nm", "speed_grid", "RPM"]
+__all__ = ["ALL_FITS", "COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "FITS", "K_PIECE_FITS",
+           "ConvexModel", "FitReport", "model_or_fit", "fit_convex_model", "fit_max_of_k_quadratics",
+           "fit_max_of_two_quadratics", "fit_quadratic_nonneg", "fit_quadratic_origin_nonneg", "fit_report",
+           "max_of_pieces", "paper_quadratic_model", "piece_crossings_nm", "speed_grid", "RPM"]

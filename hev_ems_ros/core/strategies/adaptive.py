@@ -25,8 +25,19 @@ Vehicle-derived tuning (``derive_tuning``), no constants that belong to one vehi
   the same slope over all the steps.
 - Kp(v) = E_max / (max(G(v), floor) tau) (tau = ``time_constant_s``, floor = ``gain_floor_rel`` x
   nominal G): the linearised SoE loop dSoE/dt = -P_batt / E_max then has the time constant tau at
-  every speed, whatever the vehicle (``gain_schedule`` false: one gain, the nominal G's).
+  every speed, whatever the vehicle (``gain_schedule`` false, the default: one gain, the nominal G's).
 - R(v) (``regen_table``): the SoE a synthetic 1 m/s^2 stop from speed v regains.
+
+Decision rule (``rule``): ``analytical`` (default) the PMP rule above on the convex model; ``map`` the same
+Hamiltonian minimised on the true maps (``map_rule.py``: one step of the ``ecms`` method), with its own
+s0 (``map_rule_s0``) and the same loop.
+
+Demand guard (``plant_window.demand_guard``, both rules): an engine-on traction split whose TRUE battery
+power (machine map, accessories, and the cranking power when this step is a start) is beyond the plant's
+discharge limit, or that is short of the demand, is moved onto the plant's window, the engine taking
+the rest; the governor's engine-off test gets the window less the pure-electric split's fit error
+(``off_split_window``), so that it passes only where the plant can drive electrically. The plant would
+otherwise cut the machine torque and leave the step unmet (docs/ONLINE_EMS.md, "Demand and the SoE window").
 
 Status: ``SATURATED`` when the decision sits on a component or battery limit (machine torque limit,
 battery power window, engine full load, regeneration cut by a limit so the friction brake takes part,
@@ -48,7 +59,7 @@ from ..plant import Controls, ScalarPack
 from ..vehicle.maps import interp_scalar
 from ..vehicle.model import Vehicle
 from .base import ParamSpec, StrategyResult
-from .plant_window import battery_power_window
+from .plant_window import battery_power_window, demand_guard, off_split_window, start_power_w
 from .pmp import OneStepDecision, ScalarPmpRule, SoeModel, decide_steps, prepare_steps, solve_equivalence_factor
 from .rule import larger_root
 from .start_governor import StartGovernor
@@ -110,8 +121,9 @@ PARAMETERS: dict[str, ParamSpec] = {
                                  (1.0, 1e6)),
     "integral_time_s": ParamSpec(10000.0, "integral time T_i of the SoE feedback, s (Ki = Kp(v) / T_i); 0: no integral",
                                  (0.0, 1e7)),
-    "gain_schedule": ParamSpec(True, ("schedule the gain on the vehicle speed, Kp(v) = E_max / (G(v) tau) "
-                                      "(false: one gain from the trips' mean G)"), None),
+    "gain_schedule": ParamSpec(False, ("schedule the gain on the vehicle speed, Kp(v) = E_max / (G(v) tau) "
+                                       "(false: one gain from the trips' mean G; the default since issue 11's "
+                                       "family tuning, docs/ONLINE_EMS.md)"), None),
     "gain_floor_rel": ParamSpec(0.25, ("lowest G(v) used for the gain, relative to the trips' mean G (caps Kp(v) "
                                        "at 1 / this times the nominal gain)"), (0.01, 1.0)),
     "s_min_rel": ParamSpec(0.7, "lower bound of the adapted s, relative to s0", (0.0, 1.0)),
@@ -151,7 +163,12 @@ PARAMETERS: dict[str, ParamSpec] = {
                                      (0.0, 1.0)),
     "stop_at_standstill": ParamSpec(True, ("stop the engine as soon as the vehicle stands (min on time kept), not "
                                            "after the accumulated idle fuel reaches the start cost"), None),
+    "rule": ParamSpec("analytical", ("decision rule at the adapted s: analytical (Eq. 28 with the T_lim thresholds "
+                                     "on the convex model, the paper's) or map (the same Hamiltonian minimised on "
+                                     "the true maps, the ecms method one step at a time; slower)"), None),
 }
+RULES = ("analytical", "map")  # choices of the string parameter "rule"
+CHOICES: dict[str, tuple[str, ...]] = {"rule": RULES}
 
 
 def _is_number(v: Any) -> bool:
@@ -166,6 +183,10 @@ def validate_params(params: dict) -> list[str]:
             problems.append(f"{name}: unknown parameter (known: {', '.join(PARAMETERS)})")
             continue
         spec = PARAMETERS[name]
+        if isinstance(spec.default, str):
+            if value not in CHOICES[name]:
+                problems.append(f"{name}: must be one of {', '.join(CHOICES[name])}, got {value!r}")
+            continue
         if isinstance(spec.default, bool):
             if not isinstance(value, (bool, np.bool_)):
                 problems.append(f"{name}: must be true or false, got {value!r}")
@@ -321,6 +342,27 @@ def _fit_torque(b0: float, b1: float, b2: float, p_w: float) -> float | None:
     return float(root) if ok else None
 
 
+FIT_ERROR_POINTS = 41  # per axis: the grid of machine speeds x torques where the fit error is taken
+
+
+def _fit_error_max_w(vehicle: Vehicle, pmp_rule: ScalarPmpRule) -> float:
+    """The largest amount by which the convex model's P_e fit underestimates the machine map (W, >= 0) on a
+    grid over the shaft speeds and the machine's torque range: a fitted battery power below the plant's
+    limit by more than this cannot be beyond it on the true map."""
+    em = vehicle.machine
+    k = float(em.speed_ratio_to_engine)
+    w_top = min(float(vehicle.engine.max_speed_radps), float(em.max_speed_radps) / k)
+    worst = 0.0
+    for w in np.linspace(0.0, w_top, FIT_ERROR_POINTS)[1:]:
+        w_e = k * float(w)
+        lo, hi = float(em.min_torque_nm(w_e)), float(em.max_torque_nm(w_e))
+        te = np.linspace(lo, hi, FIT_ERROR_POINTS)
+        true = em.electric_power_w(np.full(te.shape, w_e), te)
+        fit = np.array([pmp_rule.electric_power_fit(float(w), float(x)) for x in te])
+        worst = max(worst, float(np.max(true - fit)))
+    return worst
+
+
 def _finite(*values: float) -> bool:
     """All values are finite numbers (int, float, numpy scalars; not strings or None)."""
     try:
@@ -354,6 +396,7 @@ class OnlineEms:
         self.rule = ScalarPmpRule(self.model, vehicle)
         self.governor = StartGovernor(vehicle, self.rule) if vehicle.engine.start is not None else None
         self._pack = ScalarPack(vehicle.battery)
+        self._fit_err_w = _fit_error_max_w(vehicle, self.rule)
         self._k = float(vehicle.machine.speed_ratio_to_engine)
         self._n_gears = vehicle.transmission.n_gears
         self._w_idle = float(vehicle.engine.idle_speed_radps)
@@ -403,7 +446,14 @@ class OnlineEms:
             raise UserError("EMS parameters: " + "; ".join(problems))
         self.params = merged
         p = merged
-        self.s0 = float(p["s0"]) or self.tuning.s0
+        self.rule_name = str(p["rule"])
+        if self.rule_name == "map" and getattr(self, "map_rule", None) is None:
+            from .map_rule import MapRule, map_rule_s0
+
+            self.map_rule = MapRule(self.vehicle)
+            self.map_s0 = map_rule_s0(self.vehicle)
+        derived_s0 = self.map_s0 if self.rule_name == "map" else self.tuning.s0
+        self.s0 = float(p["s0"]) or derived_s0
         self.s_min = float(p["s_min_rel"]) * self.s0
         self.s_max = float(p["s_max_rel"]) * self.s0
         self.s_fixed = float(p["s_fixed"]) or self.s0
@@ -523,6 +573,12 @@ class OnlineEms:
         window = battery_power_window(self._pack, soe_f, dt_s, self.margin)
         p_lo, p_hi = window.p_lo_w, window.p_hi_w
         governor = gov if self.onoff and self.use_governor else None  # start cost and min times
+        was_on = gov.engine_on if gov is not None else True  # without a start model no step is a start
+        if governor is not None and t > 0.0 and w > 0.0 and gear > 0:
+            # its engine-off test on the fit, made the true map's (plant_window.off_split_window)
+            p_fit_off = self.rule.electric_power_fit(w, t / self._k) + self.rule.p_aux
+            if p_fit_off > NEAR_LIMIT * p_hi:
+                p_hi = min(p_hi, off_split_window(self.vehicle, w, t, p_fit_off, p_hi))
         d = (governor.decide(w, t, gear, s, (p_lo, p_hi), dt_s) if governor is not None
              else self.rule.decide_step(w, t, gear, s, self.onoff, (p_lo, p_hi)))
         # the rule's P_e fit may underestimate P_e: near a limit check the true machine map, tighten once if needed
@@ -539,8 +595,45 @@ class OnlineEms:
             governor.accept()  # the governor's state after this step (start_governor.py)
         elif gov is not None:
             gov.commit(bool(d.engine_on), dt_s)
+        if self.rule_name == "map":  # the map-exact split (map_rule.py); with the governor in its engine state
+            if governor is None or d.engine_on:
+                d = self._map_split(d, w, t, gear, dt_s, soe_f, s, self.onoff and governor is None)
+            p_lo, p_hi = pl, ph  # the map rule works in the plant's own window (true maps, no fit error)
+        guarded = self._guard_demand(d, w, t, dt_s, ph, was_on)
+        if guarded is not None:
+            return Decision(guarded.engine_on, guarded.engine_torque_nm, guarded.motor_torque_nm,
+                            guarded.brake_torque_nm, float(s), SATURATED)
         return Decision(d.engine_on, d.engine_torque_nm, d.motor_torque_nm, d.brake_torque_nm, float(s),
                         self._status(w, t, gear, d, p_lo, p_hi))
+
+    def _guard_demand(self, d: OneStepDecision, w: float, t: float, dt_s: float, plant_p_hi: float,
+                      was_on: bool) -> OneStepDecision | None:
+        """``plant_window.demand_guard`` for an engine-on traction split that might leave demand unmet: a start
+        step (its cranking power shares the battery's discharge limit), a battery power near the plant's
+        limit, or a split short of the demand. None when the split stands."""
+        if not d.engine_on or t <= 0.0:
+            return None
+        p_start = start_power_w(self.vehicle, dt_s) if not was_on else 0.0
+        short = d.engine_torque_nm + self._k * d.motor_torque_nm + d.brake_torque_nm < t - 1e-6 * max(1.0, t)
+        if not (p_start > 0.0 or short or d.battery_power_fit_w + self._fit_err_w > plant_p_hi):
+            return None
+        moved = demand_guard(self.vehicle, w, t, d.engine_torque_nm, d.motor_torque_nm, d.engine_max_torque_nm,
+                             d.machine_min_torque_nm, d.machine_max_torque_nm, plant_p_hi, p_start)
+        if moved is None:
+            return None
+        return d._replace(engine_torque_nm=moved[0], motor_torque_nm=moved[1], brake_torque_nm=0.0)
+
+    def _map_split(self, d: OneStepDecision, w: float, t: float, gear: int, dt_s: float, soe: float, s: float,
+                   engine_onoff: bool) -> OneStepDecision:
+        """``rule: map``: the least-H split on the true maps at s (``MapRule.decide``; ``engine_onoff`` false:
+        engine on) with the limits of the analytical decision ``d``; ``d`` itself where the map rule has no
+        candidate."""
+        split = self.map_rule.decide(w, t, gear, dt_s, soe, s, engine_onoff)
+        if split is None:
+            return d
+        on, ti, te, tb, p_batt = split
+        return d._replace(engine_on=bool(on), engine_torque_nm=float(ti), motor_torque_nm=float(te),
+                          brake_torque_nm=float(tb), battery_power_fit_w=float(p_batt))
 
     def _valid(self, dt_s, w, t, gear, soe) -> bool:
         if not _finite(dt_s, w, t, soe) or dt_s <= 0.0 or w < 0.0:

@@ -61,6 +61,63 @@ def _chem(ocv, r_d, r_c, p):
 
 
 @dp._njit
+def ecms_step(k, s, soe, fuel, power, cnt, dt_k, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max, lhv,
+              losses, ext):
+    """One step of the map-exact rule at SoE ``soe`` and equivalence factor ``s``: the candidate of step k
+    (table row k, or a battery-limited extreme) that minimises H = fuel + s (OCV i or P_batt) dt / H_f within
+    the battery's power bounds at that SoE (the nearest one when none is inside). Returns (candidate index:
+    < cnt[k] a table column, cnt[k] + e the extreme e; its P_batt (clipped to the bounds), fuel g, the
+    extreme's T_e or NaN, the next SoE). Shared by the offline ``ecms`` method and the online EMS's
+    ``rule: map`` (``map_rule.py``)."""
+    ocv = dp._interp(tab_soc, tab_ocv, soe)
+    r_d = dp._interp(tab_soc, tab_rd, soe)
+    r_c = dp._interp(tab_soc, tab_rc, soe)
+    p_lo, p_hi = dp._bounds(ocv, r_d, r_c, soe, dt_k, v_min, v_max, lo, hi, e_max)
+    w = s * dt_k / lhv  # g of fuel per W of battery power over the step
+    best = np.inf
+    arg = -1
+    near = np.inf  # fallback: the candidate nearest the battery window
+    arg_near = 0
+    for u in range(cnt[k]):
+        p = power[k, u]
+        if p > p_hi or p < p_lo:
+            d = p - p_hi if p > p_hi else p_lo - p
+            if d < near:
+                near = d
+                arg_near = u
+            continue
+        h = fuel[k, u] + w * (_chem(ocv, r_d, r_c, p) if losses else p)
+        if h < best:
+            best = h
+            arg = u
+    p1, f1, t1, p2, f2, t2 = dp._extremes(ext, k, p_lo, p_hi)
+    te_x = np.nan
+    f_x = 0.0
+    p_x = 0.0
+    for e in range(2):
+        p = p1 if e == 0 else p2
+        if not (p_lo <= p <= p_hi):
+            continue
+        f = f1 if e == 0 else f2
+        h = f + w * (_chem(ocv, r_d, r_c, p) if losses else p)
+        if h < best:
+            best = h
+            arg = cnt[k] + e
+            te_x = t1 if e == 0 else t2
+            f_x = f
+            p_x = p
+    if arg < 0:
+        arg = arg_near
+    if arg < cnt[k]:
+        p = min(max(power[k, arg], p_lo), p_hi)
+        f_out = fuel[k, arg]
+    else:
+        p = p_x
+        f_out = f_x
+    return arg, p, f_out, te_x, dp._next_soe(ocv, r_d, r_c, soe, p, dt_k, lo, hi, e_max)
+
+
+@dp._njit
 def _ecms_run(s1, s2, m_switch, soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
               e_max, lhv, losses, ext, u_out, te_out, fuel_out, soe_out):
     """One forward run: s1 before step m_switch, s2 from it on. Returns the final SoE. ``losses``: the
@@ -69,54 +126,12 @@ def _ecms_run(s1, s2, m_switch, soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, ta
     n_steps = cnt.size
     for k in range(n_steps):
         s = s1 if k < m_switch else s2
-        ocv = dp._interp(tab_soc, tab_ocv, soe)
-        r_d = dp._interp(tab_soc, tab_rd, soe)
-        r_c = dp._interp(tab_soc, tab_rc, soe)
-        p_lo, p_hi = dp._bounds(ocv, r_d, r_c, soe, dt[k], v_min, v_max, lo, hi, e_max)
-        w = s * dt[k] / lhv  # g of fuel per W of battery power over the step
-        best = np.inf
-        arg = -1
-        near = np.inf  # fallback: the candidate nearest the battery window
-        arg_near = 0
-        for u in range(cnt[k]):
-            p = power[k, u]
-            if p > p_hi or p < p_lo:
-                d = p - p_hi if p > p_hi else p_lo - p
-                if d < near:
-                    near = d
-                    arg_near = u
-                continue
-            h = fuel[k, u] + w * (_chem(ocv, r_d, r_c, p) if losses else p)
-            if h < best:
-                best = h
-                arg = u
-        p1, f1, t1, p2, f2, t2 = dp._extremes(ext, k, p_lo, p_hi)
-        te_x = np.nan
-        f_x = 0.0
-        p_x = 0.0
-        for e in range(2):
-            p = p1 if e == 0 else p2
-            if not (p_lo <= p <= p_hi):
-                continue
-            f = f1 if e == 0 else f2
-            h = f + w * (_chem(ocv, r_d, r_c, p) if losses else p)
-            if h < best:
-                best = h
-                arg = cnt[k] + e
-                te_x = t1 if e == 0 else t2
-                f_x = f
-                p_x = p
-        if arg < 0:
-            arg = arg_near
+        arg, _, f_out, te_x, soe = ecms_step(k, s, soe, fuel, power, cnt, dt[k], tab_soc, tab_ocv, tab_rd, tab_rc,
+                                             v_min, v_max, lo, hi, e_max, lhv, losses, ext)
         u_out[k] = arg
-        if arg < cnt[k]:
-            p = min(max(power[k, arg], p_lo), p_hi)
-            fuel_out[k] = fuel[k, arg]
-        else:
-            p = p_x
+        if arg >= cnt[k]:
             te_out[k] = te_x
-            fuel_out[k] = f_x
-        soe = dp._next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
+        fuel_out[k] = f_out
         soe_out[k] = soe
     return soe
 

@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..plant import ScalarPack
+from ..plant import ScalarPack, _solve_torque
 from ..vehicle.model import Vehicle
 
 PLANT_WINDOW_MARGIN = 0.01  # relative margin kept from the plant's battery power limits (second pass)
@@ -66,4 +66,58 @@ def battery_power_window(pack: ScalarPack, soe: float, dt_s: float, margin: floa
     return BatteryWindow(p_lo * keep, p_hi * keep, p_lo, p_hi)
 
 
-__all__ = ["PLANT_NEAR_LIMIT", "PLANT_WINDOW_MARGIN", "BatteryWindow", "battery_power_window", "plant_power_window"]
+def start_power_w(vehicle: Vehicle, dt_s: float) -> float:
+    """The cranking power a start draws from the battery over a step of ``dt_s`` (the plant's rule 5:
+    ``electric_energy_j / dt`` on top of the accessories); 0 without a start model."""
+    st = vehicle.engine.start
+    return float(st.electric_energy_j) / dt_s if st is not None and dt_s > 0.0 else 0.0
+
+
+def off_split_window(vehicle: Vehicle, w: float, t_dem: float, p_fit_off_w: float, p_hi_w: float) -> float:
+    """The upper end of the battery window an engine-off test on the FIT should use so that it passes only
+    where the pure-electric split (T_e = T_dem / k) passes on the TRUE machine map: ``p_hi_w`` less the fit
+    error P_e_true - P_e_fit of that split where it is positive (the fit underestimates P_e), as the offline
+    plant window does (``plant_power_window``). ``p_fit_off_w``: the fit's P_e + P_aux of the split."""
+    em = vehicle.machine
+    w_e = em.speed_ratio_to_engine * w
+    p_true = em.electric_power_w_scalar(w_e, t_dem / em.speed_ratio_to_engine) + vehicle.accessory_power_w
+    err = p_true - p_fit_off_w
+    return p_hi_w - err if err > 0.0 else p_hi_w
+
+
+def demand_guard(vehicle: Vehicle, w: float, t_dem: float, ti: float, te: float, ti_max: float, te_min: float,
+                 te_max: float, plant_p_hi_w: float, start_power: float = 0.0) -> tuple[float, float] | None:
+    """An engine-on traction split (T_i, T_e) moved so that the plant delivers the demand wherever its
+    battery can (None when nothing needs to change).
+
+    The plant (rule 3) cuts a machine torque whose TRUE electric power, with the accessories and the
+    cranking power of a start in this step (``start_power``), is beyond its discharge limit
+    ``plant_p_hi_w``; the shaft then gets less than demanded, although the engine might have had torque
+    left. Here: T_e is lowered to the most the plant's window gives on the true map, the engine takes the
+    rest up to ``ti_max``; then, if the split is still short of the demand (a rule that kept a margin or
+    trusted an optimistic fit), T_e is raised towards that same limit. The constrained optimum of a convex
+    H lies on that boundary, so this is also the rule's split with the start power in the window."""
+    em = vehicle.machine
+    k = em.speed_ratio_to_engine
+    w_e = k * w
+    if t_dem <= 0.0 or w_e <= 0.0 or not ti_max >= 0.0:
+        return None
+    p_avail = plant_p_hi_w - (vehicle.accessory_power_w + start_power)
+    p_avail -= 1e-9 * max(1.0, abs(plant_p_hi_w))  # rounding: the plant adds the accessories back
+    pe = em.electric_power_w_scalar
+    tol = 1e-6 * max(1.0, abs(t_dem))
+    ti_new, te_new = ti, te
+    if pe(w_e, te) > p_avail:
+        te_new = _solve_torque(pe, w_e, p_avail, te_min, te)
+        ti_new = min(max(t_dem - k * te_new, 0.0), ti_max)
+    if ti_new + k * te_new < t_dem - tol:
+        te_hi = min(te_max, (t_dem - ti_new) / k)
+        if te_hi > te_new:
+            te_new = _solve_torque(pe, w_e, p_avail, te_new, te_hi) if pe(w_e, te_hi) > p_avail else te_hi
+    if ti_new == ti and te_new == te:
+        return None
+    return ti_new, te_new
+
+
+__all__ = ["PLANT_NEAR_LIMIT", "PLANT_WINDOW_MARGIN", "BatteryWindow", "battery_power_window", "demand_guard",
+           "off_split_window", "plant_power_window", "start_power_w"]
