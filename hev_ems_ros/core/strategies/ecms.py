@@ -36,6 +36,7 @@ a user without the DP can run (milliseconds per evaluation).
 from __future__ import annotations
 
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -45,6 +46,9 @@ from ..trace_miss import find_trace_miss
 from ..vehicle.model import Vehicle
 from . import dp
 from .base import StrategyResult
+
+if TYPE_CHECKING:
+    from .ecms_starts import StartRule
 
 DEFAULT_N_TORQUE = 101
 DEFAULT_N_BRAKE = 21
@@ -61,6 +65,52 @@ def _chem(ocv, r_d, r_c, p):
 
 
 @dp._njit
+def _step_best(k, w, ocv, r_d, r_c, p_lo, p_hi, p_add, fuel, power, cnt_k, ext, losses):
+    """argmin of H over step k's candidates (``fuel``, ``power``: the compact table, ``cnt_k`` of them, then the
+    battery-limited extremes ``ext``) whose battery power plus ``p_add`` (a start's cranking power, 0 else)
+    is within [p_lo, p_hi]; ``w`` g of fuel per W of battery power over the step. Returns (H in g, index or
+    -1 where no candidate fits, the extreme's T_e, fuel and battery power (without ``p_add``), the index of
+    the candidate nearest the battery window)."""
+    lo_c = p_lo - p_add
+    hi_c = p_hi - p_add
+    best = np.inf
+    arg = -1
+    near = np.inf  # fallback: the candidate nearest the battery window
+    arg_near = 0
+    for u in range(cnt_k):
+        p = power[k, u]
+        if p > hi_c or p < lo_c:
+            d = p - hi_c if p > hi_c else lo_c - p
+            if d < near:
+                near = d
+                arg_near = u
+            continue
+        q = p + p_add
+        h = fuel[k, u] + w * (_chem(ocv, r_d, r_c, q) if losses else q)
+        if h < best:
+            best = h
+            arg = u
+    p1, f1, t1, p2, f2, t2 = dp._extremes(ext, k, lo_c, hi_c)
+    te_x = np.nan
+    f_x = 0.0
+    p_x = 0.0
+    for e in range(2):
+        p = p1 if e == 0 else p2
+        if not (lo_c <= p <= hi_c):
+            continue
+        f = f1 if e == 0 else f2
+        q = p + p_add
+        h = f + w * (_chem(ocv, r_d, r_c, q) if losses else q)
+        if h < best:
+            best = h
+            arg = cnt_k + e
+            te_x = t1 if e == 0 else t2
+            f_x = f
+            p_x = p
+    return best, arg, te_x, f_x, p_x, arg_near
+
+
+@dp._njit
 def _ecms_run(s1, s2, m_switch, soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
               e_max, lhv, losses, ext, u_out, te_out, fuel_out, soe_out):
     """One forward run: s1 before step m_switch, s2 from it on. Returns the final SoE. ``losses``: the
@@ -74,38 +124,8 @@ def _ecms_run(s1, s2, m_switch, soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, ta
         r_c = dp._interp(tab_soc, tab_rc, soe)
         p_lo, p_hi = dp._bounds(ocv, r_d, r_c, soe, dt[k], v_min, v_max, lo, hi, e_max)
         w = s * dt[k] / lhv  # g of fuel per W of battery power over the step
-        best = np.inf
-        arg = -1
-        near = np.inf  # fallback: the candidate nearest the battery window
-        arg_near = 0
-        for u in range(cnt[k]):
-            p = power[k, u]
-            if p > p_hi or p < p_lo:
-                d = p - p_hi if p > p_hi else p_lo - p
-                if d < near:
-                    near = d
-                    arg_near = u
-                continue
-            h = fuel[k, u] + w * (_chem(ocv, r_d, r_c, p) if losses else p)
-            if h < best:
-                best = h
-                arg = u
-        p1, f1, t1, p2, f2, t2 = dp._extremes(ext, k, p_lo, p_hi)
-        te_x = np.nan
-        f_x = 0.0
-        p_x = 0.0
-        for e in range(2):
-            p = p1 if e == 0 else p2
-            if not (p_lo <= p <= p_hi):
-                continue
-            f = f1 if e == 0 else f2
-            h = f + w * (_chem(ocv, r_d, r_c, p) if losses else p)
-            if h < best:
-                best = h
-                arg = cnt[k] + e
-                te_x = t1 if e == 0 else t2
-                f_x = f
-                p_x = p
+        _, arg, te_x, f_x, p_x, arg_near = _step_best(k, w, ocv, r_d, r_c, p_lo, p_hi, 0.0, fuel, power, cnt[k],
+                                                      ext, losses)
         if arg < 0:
             arg = arg_near
         u_out[k] = arg
@@ -154,9 +174,23 @@ class _Rule:
                           *self.battery, self.lhv, self.losses, self.ext, u, te, fuel, soe)
         return float(final), (u, te, fuel, soe)
 
+    @property
+    def n_steps(self) -> int:
+        return int(self.cnt.size)
+
+    @property
+    def controls_per_step_max(self) -> int:
+        return int(self.cnt.max()) + 2
+
     def controls(self, out) -> Controls:
         u, te, _, _ = out
         return dp.controls_from_indices(self.table, u, self.cnt, te, self.engine_onoff)[0]
+
+    def battery_limited_steps(self, out) -> int:
+        return int(np.count_nonzero(out[0] >= self.cnt))
+
+    def info(self, out) -> dict:
+        return {}
 
 
 def _bracket(rule: _Rule, target: float):
@@ -179,6 +213,54 @@ def _bracket(rule: _Rule, target: float):
     return s_lo, f_lo, s_hi, f_hi
 
 
+def _bisect(rule, target: float, bracket: tuple[float, float, float, float] | None = None):
+    """s by bisection on ``rule.run`` (module docstring): (s*, None, None), or (None, s_lo, s_hi) at a jump.
+    ``bracket``: (s_lo, SoE_N(s_lo), s_hi, SoE_N(s_hi)) around the target to start from (default ``_bracket``)."""
+    s_lo, f_lo, s_hi, f_hi = _bracket(rule, target) if bracket is None else bracket
+    s_star = s_lo if abs(f_lo - target) <= SOE_TOL else (s_hi if abs(f_hi - target) <= SOE_TOL else None)
+    while s_star is None:
+        mid = 0.5 * (s_lo + s_hi)
+        if not (s_lo < mid < s_hi) or s_hi - s_lo <= S_REL_TOL * s_hi:
+            break
+        f_mid = rule.run(mid)[0]
+        if abs(f_mid - target) <= SOE_TOL:
+            s_star = mid
+        elif f_mid < target:
+            s_lo, f_lo = mid, f_mid
+        else:
+            s_hi, f_hi = mid, f_mid
+    return s_star, s_lo, s_hi
+
+
+def _switch(rule, s1: float, s2: float, target: float):
+    """The two-value switch (Eq. 34): s1 before step m, s2 from m on; SoE_N(m) falls from SoE_N(s2) to
+    SoE_N(s1). Returns (switching step, final SoE, the run's output)."""
+    a, b = 0, rule.n_steps  # F(a) = SoE_N(s2 everywhere) >= target >= F(b)
+    while b - a > 1:
+        m = (a + b) // 2
+        if rule.run(s1, s2, m)[0] >= target:
+            a = m
+        else:
+            b = m
+    fb, out_b = rule.run(s1, s2, b)
+    if abs(fb - target) <= SOE_TOL:
+        return b, fb, out_b
+    # the side that meets SoE_N >= target (one step's decision can move SoE_N a lot: SoE-dependent limits)
+    final, out = rule.run(s1, s2, a)
+    return a, final, out
+
+
+def _search(rule, target: float):
+    """``_bisect``, then the two-value switch at a jump: (s*, s1, s2, switching step, final SoE, the run's
+    output); s1 = s2 = None without a jump."""
+    s_star, s_lo, s_hi = _bisect(rule, target)
+    if s_star is not None:
+        final, out = rule.run(s_star)
+        return s_star, None, None, None, final, out
+    switching, final, out = _switch(rule, s_lo, s_hi, target)
+    return 0.5 * (s_lo + s_hi), s_lo, s_hi, switching, final, out
+
+
 def solve_ecms(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool = True,
                n_torque: int = DEFAULT_N_TORQUE, n_brake: int = DEFAULT_N_BRAKE,
                soe_target: float | None = None, battery_losses: bool = True) -> StrategyResult:
@@ -195,50 +277,39 @@ def solve_ecms(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool =
             raise UserError(f"ECMS: {name} = {v} is outside the battery's soe_limits [{lo}, {hi}]")
     dp._warm_up()
     _warm_up()
+    if engine_onoff and vehicle.engine.start is not None:
+        from .ecms_starts import warm_up as warm_up_starts
+
+        warm_up_starts()
     t0 = time.perf_counter()
-    rule = _Rule(vehicle, demand, soe0, engine_onoff, n_torque, n_brake, battery_losses)
-    s_lo, f_lo, s_hi, f_hi = _bracket(rule, target)
-    s_star = s_lo if abs(f_lo - target) <= SOE_TOL else (s_hi if abs(f_hi - target) <= SOE_TOL else None)
-    while s_star is None:
-        mid = 0.5 * (s_lo + s_hi)
-        if not (s_lo < mid < s_hi) or s_hi - s_lo <= S_REL_TOL * s_hi:
-            break
-        f_mid = rule.run(mid)[0]
-        if abs(f_mid - target) <= SOE_TOL:
-            s_star = mid
-        elif f_mid < target:
-            s_lo, f_lo = mid, f_mid
-        else:
-            s_hi, f_hi = mid, f_mid
-    switching = None
-    if s_star is not None:
-        final, out = rule.run(s_star)
-        s1 = s2 = None
-    else:  # a jump: s1 = s_lo before step m, s2 = s_hi from m on (Eq. 34); SoE_N(m) falls from f_hi to f_lo
-        s1, s2 = s_lo, s_hi
-        a, b = 0, rule.cnt.size  # F(a) = SoE_N(s2 everywhere) >= target >= F(b)
-        while b - a > 1:
-            m = (a + b) // 2
-            if rule.run(s1, s2, m)[0] >= target:
-                a = m
-            else:
-                b = m
-        fb, out_b = rule.run(s1, s2, b)
-        if abs(fb - target) <= SOE_TOL:
-            switching, final, out = b, fb, out_b
-        else:  # the side that meets SoE_N >= target (one step's decision can move SoE_N a lot: SoE-dependent limits)
-            final, out = rule.run(s1, s2, a)
-            switching = a
-        s_star = 0.5 * (s1 + s2)
+    rule: _Rule | StartRule
+    if engine_onoff and vehicle.engine.start is not None:  # start cost and min times: ecms_starts.py
+        from .ecms_starts import StartRule
+
+        rule = StartRule(vehicle, demand, soe0, n_torque, n_brake, battery_losses)
+    else:
+        rule = _Rule(vehicle, demand, soe0, engine_onoff, n_torque, n_brake, battery_losses)
+    extra: dict = {}
+    if isinstance(rule, _Rule):
+        s_star, s1, s2, switching, final, out = _search(rule, target)
+    else:  # with starts: ecms_starts.solve_start_aware, from the start-free rule's s
+        from .ecms_starts import solve_start_aware
+
+        plain = _Rule(vehicle, demand, soe0, engine_onoff, n_torque, n_brake, battery_losses)
+        s_plain = _search(plain, target)[0]
+        s_star, s1, s2, switching, final, out, extra = solve_start_aware(rule, target, s_plain)
+        extra["s_without_start_cost"] = s_plain
+        extra["iterations_without_start_cost"] = plain.calls
     controls = rule.controls(out)
     cpu = time.perf_counter() - t0
     info = {
         "equivalence_factor": float(s_star), "s1": s1, "s2": s2, "switching_step": switching,
         "soe_final_rule": final, "soe_target": target, "iterations": rule.calls,
-        "n_torque": int(n_torque), "n_brake": int(n_brake), "controls_per_step_max": int(rule.cnt.max()) + 2,
-        "battery_limited_steps": int(np.count_nonzero(out[0] >= rule.cnt)),
+        "n_torque": int(n_torque), "n_brake": int(n_brake), "controls_per_step_max": rule.controls_per_step_max,
+        "battery_limited_steps": rule.battery_limited_steps(out),
         "hamiltonian": ("H = P_fuel + s OCV i" if battery_losses else "H = P_fuel + s P_batt")
         + " on the original maps (dense candidate set + battery-limited extremes)",
+        **rule.info(out), **extra,
     }
     return StrategyResult(method="ecms", controls=controls, cpu_s=cpu, engine_onoff=engine_onoff, info=info)
 

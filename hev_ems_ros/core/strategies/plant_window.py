@@ -20,11 +20,42 @@ from ..vehicle.model import Vehicle
 
 PLANT_WINDOW_MARGIN = 0.01  # relative margin kept from the plant's battery power limits (second pass)
 PLANT_NEAR_LIMIT = 0.05  # within this fraction of a plant limit, PMP also checks along the plant's own SoE
+PLANT_SOE_NEAR = 0.05  # ... and where its model SoE comes this close to the SoE window (the plant's SoE drifts)
+
+
+def soe_window_power_limits_w(vehicle: Vehicle, soe: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P_lo, P_hi) of each step from the SoE window alone: the most the battery can give (take) over ``dt_s``
+    without leaving [soe_min, soe_max] from ``soe`` (``ScalarPack.power_bounds``' SoE part, vectorised)."""
+    bat = vehicle.battery
+    lo, hi = bat.soe_limits
+    soe = np.asarray(soe, dtype=float)
+    ocv = bat.ocv_v(soe)
+    k = bat.energy_j / (ocv * np.asarray(dt_s, dtype=float))
+    i_hi = np.minimum(np.maximum((soe - lo) * k, 0.0), ocv / (2.0 * bat.r_dis_ohm(soe)))
+    i_lo = np.minimum((soe - hi) * k, 0.0)
+    return ocv * i_lo - bat.r_chg_ohm(soe) * i_lo**2, ocv * i_hi - bat.r_dis_ohm(soe) * i_hi**2
+
+
+def plant_limits_w(vehicle: Vehicle, soe_start: np.ndarray, soe_start_plant: np.ndarray | None = None,
+                   dt_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The plant's battery power limits per step (``Battery.power_limits_w``) at the model SoE and, when
+    given, at the plant's own SoE, the narrower of the two; with ``dt_s`` also the SoE window along the
+    plant's SoE (where the plant's SoE sits on soe_min it cannot discharge, whatever the model's says)."""
+    bat = vehicle.battery
+    p_lo, p_hi = (np.asarray(v, dtype=float) for v in bat.power_limits_w(soe_start))
+    if soe_start_plant is not None:
+        lo_2, hi_2 = bat.power_limits_w(soe_start_plant)
+        p_lo, p_hi = np.maximum(p_lo, lo_2), np.minimum(p_hi, hi_2)
+        if dt_s is not None:
+            lo_3, hi_3 = soe_window_power_limits_w(vehicle, soe_start_plant, dt_s)
+            p_lo, p_hi = np.maximum(p_lo, lo_3), np.minimum(p_hi, hi_3)
+    return p_lo, p_hi
 
 
 def plant_power_window(vehicle: Vehicle, p_true_w: np.ndarray, p_fit_w: np.ndarray, active: np.ndarray,
                        soe_start: np.ndarray, soe_start_plant: np.ndarray | None = None,
-                       margin: float = PLANT_WINDOW_MARGIN) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                       margin: float = PLANT_WINDOW_MARGIN,
+                       dt_s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(violated steps, lower, upper P_batt window per step, W) for commanded machine torques.
 
     ``p_true_w``/``p_fit_w``: the machine map's and the model's P_e at the commanded torques (W, without
@@ -32,13 +63,9 @@ def plant_power_window(vehicle: Vehicle, p_true_w: np.ndarray, p_fit_w: np.ndarr
     (the model's SoE at the start of each step) and, when given, also at ``soe_start_plant`` (the plant's
     own SoE under the same controls): the narrower of the two. Violated: P_e_true + P_aux beyond the
     plant's limits (relative tolerance 1e-6). The window is not clamped here (the callers keep T_e = 0
-    feasible in their own terms).
+    feasible in their own terms). ``dt_s``: the SoE window along the plant's SoE too (``plant_limits_w``).
     """
-    bat = vehicle.battery
-    p_lo_plant, p_hi_plant = (np.asarray(v, dtype=float) for v in bat.power_limits_w(soe_start))
-    if soe_start_plant is not None:
-        lo_2, hi_2 = bat.power_limits_w(soe_start_plant)
-        p_lo_plant, p_hi_plant = np.maximum(p_lo_plant, lo_2), np.minimum(p_hi_plant, hi_2)
+    p_lo_plant, p_hi_plant = plant_limits_w(vehicle, soe_start, soe_start_plant, dt_s)
     p_batt = p_true_w + vehicle.accessory_power_w
     tol = 1e-6 * np.maximum(1.0, np.abs(p_batt))
     violated = active & ((p_batt > p_hi_plant + tol) | (p_batt < p_lo_plant - tol))
@@ -66,4 +93,5 @@ def battery_power_window(pack: ScalarPack, soe: float, dt_s: float, margin: floa
     return BatteryWindow(p_lo * keep, p_hi * keep, p_lo, p_hi)
 
 
-__all__ = ["PLANT_NEAR_LIMIT", "PLANT_WINDOW_MARGIN", "BatteryWindow", "battery_power_window", "plant_power_window"]
+__all__ = ["PLANT_NEAR_LIMIT", "PLANT_SOE_NEAR", "PLANT_WINDOW_MARGIN", "BatteryWindow", "battery_power_window",
+           "plant_limits_w", "plant_power_window", "soe_window_power_limits_w"]

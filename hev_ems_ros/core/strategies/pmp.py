@@ -76,7 +76,7 @@ from ..plant import Controls
 from ..vehicle.model import Vehicle
 from . import rule
 from .base import StrategyResult
-from .plant_window import PLANT_NEAR_LIMIT, plant_power_window
+from .plant_window import PLANT_NEAR_LIMIT, PLANT_SOE_NEAR, PLANT_WINDOW_MARGIN, plant_limits_w, plant_power_window
 
 S_MAX = 1000.0  # widest equivalence factor tried (dimensionless: W of fuel per W of battery power)
 SOE_TOL = 1e-10  # bisection stops when |SoE_N - target| <= SOE_TOL
@@ -558,27 +558,40 @@ def solve_equivalence_factor(st: PmpSteps, sm: SoeModel, target: float, time_s, 
 
 
 def _plant_window_check(vehicle: Vehicle, model: ConvexModel, st: PmpSteps, demand: Demand, controls: tuple,
-                        soe_model: np.ndarray, soe0: float):
+                        soe_model: np.ndarray, soe0: float, window: tuple | None = None):
     """``plant_power_window`` for the commanded machine torques along the model SoE and, where the battery
-    comes near a plant limit, along the PLANT's own SoE under the same controls too (the plant's SoE drifts
-    from the model's by up to ~0.02 on long motorway runs, enough to move the limit): (violated steps,
-    (P_lo, P_hi) per step), the window intersected with the frozen one and never excluding T_e = 0.
-    The plant run (~5 ms per 1000 steps) is skipped when no step is near a limit."""
+    comes near a plant limit or the model SoE near the SoE window (``PLANT_SOE_NEAR``), along the PLANT's
+    own SoE under the same controls too, the SoE window included there (the plant's SoE drifts from the
+    model's by up to ~0.03, on NEDC too: enough to move a limit, or to put the plant on soe_min where the
+    model still has charge): (violated steps, (P_lo, P_hi) per step), the window intersected with the frozen
+    one (and with ``window``, a previous pass's) and never excluding T_e = 0 unless the plant itself cannot
+    supply the accessories there (its SoE on soe_min: then the engine must also charge, P_batt <= the
+    plant's limit). The plant run (~5 ms per 1000 steps) is skipped when no step is near a limit."""
     te = controls[2]
     p_true = vehicle.machine.electric_power_w(st.k_em * st.w, te)
     moving = st.w > 0.0
     p_lo_pl, p_hi_pl = vehicle.battery.power_limits_w(soe_model)
     p_batt = p_true + st.p_aux_w
     near = moving & ((p_batt > (1.0 - PLANT_NEAR_LIMIT) * p_hi_pl) | (p_batt < (1.0 - PLANT_NEAR_LIMIT) * p_lo_pl))
+    lo_soe, hi_soe = vehicle.battery.soe_limits
+    near_soe = bool(np.any((soe_model < lo_soe + PLANT_SOE_NEAR) | (soe_model > hi_soe - PLANT_SOE_NEAR)))
     soe_plant = None
-    if near.any():
+    dt = np.asarray(demand.dt_s, dtype=float)
+    if near.any() or near_soe:
         from ..plant import Plant
 
         soe_plant = Plant(vehicle).simulate(demand, Controls.from_arrays(*controls), soe0).soe_start
-    violated, lo, hi = plant_power_window(vehicle, p_true, st.elec_power(te), moving, soe_model, soe_plant)
+    violated, lo, hi = plant_power_window(vehicle, p_true, st.elec_power(te), moving, soe_model, soe_plant,
+                                          dt_s=dt)
     f_lo, f_hi = battery_power_limits_w(model)
-    hi = np.maximum(np.minimum(f_hi, hi), st.p_aux_w)  # never below what the accessories need at T_e = 0
+    floor = st.p_aux_w
+    if soe_plant is not None:  # where the plant cannot even supply the accessories (on soe_min)
+        floor = np.minimum(st.p_aux_w, plant_limits_w(vehicle, soe_model, soe_plant, dt)[1] * (1.0 - PLANT_WINDOW_MARGIN))
+    hi = np.maximum(np.minimum(f_hi, hi), floor)  # never below what the accessories need at T_e = 0 (as above)
     lo = np.minimum(np.maximum(f_lo, lo), 0.0)
+    if window is not None:
+        lo, hi = np.maximum(lo, window[0]), np.minimum(hi, window[1])
+        hi = np.maximum(hi, lo)
     return violated, (lo, hi)
 
 
@@ -644,14 +657,16 @@ def solve_pmp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff:
     violated = np.zeros(te.shape, bool)
     if respect_plant_battery:
         violated, bw = _plant_window_check(vehicle, model, st, demand, (on, ti, te, tb), soe[:-1], soe0)
-        if violated.any():
-            window = "frozen + plant (2 passes)"
+        passes = 1
+        while violated.any() and passes < 2:
+            passes += 1
+            window = f"frozen + plant ({passes} passes)"
             st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle, bw)
             sm = SoeModel(st, demand.dt_s, model.energy_j, soe0, engine_onoff, battery_losses)
             ef, (on, ti, te, tb) = solve_equivalence_factor(st, sm, target, demand.time_s, demand.dt_s, s_hint=ef.s)
             soe = _soe_trajectory(st, sm, te, soe0)
             iterations += ef.iterations
-            violated = _plant_window_check(vehicle, model, st, demand, (on, ti, te, tb), soe[:-1], soe0)[0]
+            violated, bw = _plant_window_check(vehicle, model, st, demand, (on, ti, te, tb), soe[:-1], soe0, bw)
     cpu = time.perf_counter() - t0
     soe_n = float(soe[-1])
     if abs(soe_n - target) > 1e-4:

@@ -32,14 +32,21 @@ from . import rule
 from .base import StrategyResult
 from .dp import _njit
 from .dp_engine import run_steps
-from .pmp import PmpSteps, SoeModel, _plant_window_check, prepare_steps, solve_equivalence_factor
+from .pmp import (
+    PmpSteps,
+    SoeModel,
+    _plant_window_check,
+    prepare_steps,
+    solve_equivalence_factor,
+)
 
 
 @_njit
-def viterbi_onoff(c_off, c_on, start_cost, n_off, n_on):
-    """Minimum-cost on/off sequence: step costs ``c_off``/``c_on`` (J, +inf = not allowed), ``start_cost``
-    per start (J), runs at least ``n_on`` / ``n_off`` steps (the first off-run and the last run exempt).
-    Returns (engine_on per step, total cost)."""
+def viterbi_onoff(c_off, c_on, c_start, n_off, n_on):
+    """Minimum-cost on/off sequence: step costs ``c_off``/``c_on`` (+inf = not allowed), ``c_start[k]`` the
+    extra cost of step k when the engine starts in it (added to ``c_on[k]``), runs at least ``n_on`` /
+    ``n_off`` steps (the first off-run and the last run exempt). Any cost unit (J here, g in ``ecms``).
+    Returns (engine_on per step, total cost). The one Viterbi of the start-aware PMP and ECMS."""
     n = c_off.size
     n_st = n_off + n_on
     v = np.full(n_st, np.inf)
@@ -57,7 +64,7 @@ def viterbi_onoff(c_off, c_on, start_cost, n_off, n_on):
                     w[t] = c
                     back[k, t] = e
                 if e == n_off - 1:  # start
-                    c = v[e] + c_on[k] + start_cost
+                    c = v[e] + c_on[k] + c_start[k]
                     if c < w[n_off]:
                         w[n_off] = c
                         back[k, n_off] = e
@@ -148,7 +155,7 @@ class _StartSoeModel(SoeModel):
         c_on = np.where(np.isfinite(c_on), c_on, np.inf)
         c_off = np.where(np.isfinite(c_off), c_off, np.inf)
         cost = self.lhv * self.start.fuel_g + s * self.start.electric_energy_j
-        on, _ = viterbi_onoff(c_off, c_on, float(cost), self.n_off, self.n_on)
+        on, _ = viterbi_onoff(c_off, c_on, np.full(c_on.size, float(cost)), self.n_off, self.n_on)
         return on
 
     def evaluate(self, s: float):
@@ -205,6 +212,34 @@ def _solve(st: PmpSteps, vehicle: Vehicle, model: ConvexModel, demand, soe0: flo
     return s, (on, ti, te, tb), soe, details
 
 
+FLOOR_REPAIR_PASSES = 3
+
+
+def _clip_engine_on(st: PmpSteps, vehicle: Vehicle, demand, s: float, on: np.ndarray, forced: np.ndarray,
+                    soe0: float, model: ConvexModel, battery_losses: bool):
+    """The plant's battery cannot serve steps ``forced`` with the engine off (its SoE on soe_min, which the
+    frozen model, ~0.03 above the plant's SoE there, does not see): the engine on there, at the same s (no
+    new bisection: a new s would only move the SoE dip and the contact elsewhere), the window of ``st``
+    already the plant's (P_batt <= its limit: the engine also feeds the accessories). The sequence nearest
+    ``on`` that has them on and keeps the min times (``viterbi_onoff`` on mismatch costs). Returns the
+    controls (on, T_i, T_e, T_brake) and the model SoE trajectory (the final SoE is then above the target:
+    charge-corrected like any miss)."""
+    start = vehicle.engine.start
+    assert start is not None
+    dt = np.asarray(demand.dt_s, dtype=float)
+    step_dt = float(dt[0]) if dt.size else 1.0
+    c_on = np.where(on | forced, 0.0, 1.0)
+    c_off = np.where(forced | ~st.off_ok & st.traction, np.inf, np.where(on, 1.0, 0.0))
+    seq, _ = viterbi_onoff(c_off, c_on, np.zeros(on.size), run_steps(start.min_off_s, step_dt),
+                           run_steps(start.min_on_s, step_dt))
+    on_d = st.decide(s, False, battery_losses)
+    seq, ti, te, tb, _ = decisions_for(st, seq, on_d)
+    sm = _StartSoeModel(st, demand.dt_s, model.energy_j, soe0, vehicle, seq, battery_losses)
+    p = st.elec_power(te) + st.p_aux_w + np.where(engine_starts(seq), sm.p_start, 0.0)
+    soe = np.concatenate([[soe0], soe0 - np.cumsum(sm.dsoe(p))])
+    return (seq, ti, te, tb), soe
+
+
 _COMPILED = False
 
 
@@ -215,7 +250,7 @@ def _warm_up() -> float:
     if _COMPILED:
         return 0.0
     t0 = time.perf_counter()
-    viterbi_onoff(np.zeros(2), np.zeros(2), 1.0, 1, 1)
+    viterbi_onoff(np.zeros(2), np.zeros(2), np.ones(2), 1, 1)
     _COMPILED = True
     return time.perf_counter() - t0
 
@@ -235,6 +270,7 @@ def solve_pmp_starts(vehicle: Vehicle, demand, soe0: float, model: ConvexModel, 
     s, ctl, soe, det = _solve(st, vehicle, model, demand, soe0, target, battery_losses)
     window = "frozen"
     violated = np.zeros(ctl[2].shape, bool)
+    repaired = 0
     if respect_plant_battery:
         violated, bw = _plant_window_check(vehicle, model, st, demand, ctl, soe[:-1], soe0)
         if violated.any():
@@ -243,10 +279,20 @@ def solve_pmp_starts(vehicle: Vehicle, demand, soe0: float, model: ConvexModel, 
             s, ctl, soe, det2 = _solve(st, vehicle, model, demand, soe0, target, battery_losses, s_hint=s)
             det2["iterations"] += det["iterations"]
             det = det2
-            violated = _plant_window_check(vehicle, model, st, demand, ctl, soe[:-1], soe0)[0]
+            violated, bw = _plant_window_check(vehicle, model, st, demand, ctl, soe[:-1], soe0, bw)
+        for _ in range(FLOOR_REPAIR_PASSES):  # the plant's SoE on soe_min with the engine off: clip there
+            forced = violated & st.traction & ~np.asarray(ctl[0], bool)
+            if not forced.any():
+                break
+            st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle, bw)
+            ctl, soe = _clip_engine_on(st, vehicle, demand, s, np.asarray(ctl[0], bool), forced, soe0, model,
+                                       battery_losses)
+            repaired += int(np.count_nonzero(forced))
+            window = "frozen + plant, engine started where the plant's battery is empty"
+            violated, bw = _plant_window_check(vehicle, model, st, demand, ctl, soe[:-1], soe0, bw)
     cpu = time.perf_counter() - t0
     soe_n = float(soe[-1])
-    if abs(soe_n - target) > 1e-4:
+    if abs(soe_n - target) > 1e-4 and not repaired:
         raise SolverError(f"start-aware PMP final SoE on the convex model {soe_n:.6g} misses the target {target:.6g}")
     on = ctl[0]
     step_dt = float(dt[0]) if dt.size else 1.0
@@ -261,7 +307,7 @@ def solve_pmp_starts(vehicle: Vehicle, demand, soe0: float, model: ConvexModel, 
         "start_cost_j": vehicle.engine.fuel_lhv_j_per_g * start.fuel_g + s * start.electric_energy_j,
         "min_on_steps": run_steps(start.min_on_s, step_dt), "min_off_steps": run_steps(start.min_off_s, step_dt),
         "starts": int(np.count_nonzero(engine_starts(on))), "jump_in_soe_final": det["jump"],
-        "model_fuel_g": det["model_fuel_g"], "compile_s": compile_s,
+        "model_fuel_g": det["model_fuel_g"], "compile_s": compile_s, "battery_empty_repair_steps": repaired,
     }
     if det["jump"]:
         info["jump_resolution"] = ("the on/off sequences either side of the jump fixed in turn, s solved for each, "
