@@ -119,3 +119,21 @@ def test_start_aware_ecms_is_near_the_start_aware_dp(vehicle, ece):
     assert gap is not None and -0.05 <= gap <= 0.5, gap
     assert run.runs["ecms"].score.min_time_violations == 0 and run.runs["ecms"].feasible
     assert run.optimality_warning is None
+
+
+def test_realistic_table_has_the_ecms_column(vehicle, ece):
+    """reproduce's realistic section on one (short) cycle: the ECMS-with-starts gap and starts are in the row."""
+    from hev_ems_ros.core.offline import solve_offline
+    from hev_ems_ros.core.reproduce import _realistic_section
+
+    real = {"ece": solve_offline(vehicle, ece, progress=False)}
+    paper = {("ece", True): solve_offline(vehicle.without_start_cost(), ece, methods=("dp",), progress=False)}
+    md = _realistic_section(vehicle, real, paper, ["ece"])
+    head = next(line for line in md if line.startswith("| cycle"))
+    assert "ECMS gap %" in head and "ECMS starts" in head
+    row = next(line for line in md if line.startswith("| ece |")).strip("|").split("|")
+    cols = [c.strip() for c in head.strip("|").split("|")]
+    ecms_run = real["ece"].runs["ecms"]
+    assert float(row[cols.index("ECMS gap %")]) == pytest.approx(real["ece"].gap_to_dp_pct("ecms"), abs=1e-3)
+    assert int(row[cols.index("ECMS starts")]) == ecms_run.score.engine_starts
+    assert ecms_run.strategy.info["start_aware"]

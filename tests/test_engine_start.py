@@ -527,12 +527,15 @@ def test_start_aware_pmp_and_convex_keep_the_min_times(vehicle, nedc):
     run = solve_offline(vehicle, demand, methods=("pmp", "cvx"), progress=False)
     pmp, cvx = run.runs["pmp"], run.runs["cvx"]
     assert pmp.strategy.info["start_aware"] and run.s_ref == pytest.approx(pmp.strategy.info["equivalence_factor"])
-    for r in (pmp, cvx):
-        assert r.score.min_time_violations == 0 and r.score.unmet_steps <= 5
+    for r in (pmp, cvx):  # NEDC: the plant's SoE reaches soe_min under the PMP's sequence (model ~0.025 above it)
+        assert r.score.min_time_violations == 0 and r.unmet_steps == 0  # ... where the engine is started (issue 10)
         assert r.score.start_fuel_g == pytest.approx(r.score.engine_starts * vehicle.start.fuel_g)
     np.testing.assert_array_equal(pmp.strategy.controls.engine_on, cvx.strategy.controls.engine_on)
     assert cvx.strategy.info["soe_final_model"] == pytest.approx(0.5, abs=1e-6)
-    assert pmp.strategy.info["soe_final_model"] == pytest.approx(0.5, abs=1e-4)
+    if pmp.strategy.info["battery_empty_repair_steps"]:  # the engine started on the plant's empty battery: more charge
+        assert pmp.strategy.info["soe_final_model"] >= 0.5 - 1e-4
+    else:
+        assert pmp.strategy.info["soe_final_model"] == pytest.approx(0.5, abs=1e-4)
     paper = solve_offline(vehicle.without_start_cost(), demand, methods=("pmp",), progress=False)
     assert pmp.score.engine_starts < paper.runs["pmp"].score.engine_starts
 

@@ -179,10 +179,12 @@ def _realistic_section(vehicle, real: dict[str, OfflineRun], paper: dict[tuple[s
           f"Start model ({st.source}): {st.fuel_g:.3g} g and {st.electric_energy_j:.0f} J per start, min on "
           f"{st.min_on_s:g} s, min off {st.min_off_s:g} s (docs/VEHICLE.md, docs/PLANT.md \"Engine starts\"). "
           "Start fuel is in the fuel; s_ref is the start-aware PMP's. DP: engine state in the DP state; PMP: "
-          "Viterbi over the engine states per s; PMP/CVX: the convex program with that on/off sequence. "
+          "Viterbi over the engine states per s; PMP/CVX: the convex program with that on/off sequence; ECMS: "
+          "the same Viterbi on the map-exact Hamiltonians (original maps, no fit; strategies/ecms_starts.py). "
           "'paper DP, starts paid': the paper-setting DP's controls scored with the start model.", "",
-          "| cycle | DP L/100km | DP starts | PMP/CVX gap % | PMP gap % | PMP starts | min-time breaches | "
-          "paper DP starts | paper DP, starts paid, gap % |", "|---|---|---|---|---|---|---|---|---|"]
+          "| cycle | DP L/100km | DP starts | PMP/CVX gap % | PMP gap % | PMP starts | ECMS gap % | ECMS starts | "
+          "min-time breaches | paper DP starts | paper DP, starts paid, gap % |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
     from .evaluate import evaluate
 
     for c in cycles:
@@ -192,9 +194,16 @@ def _realistic_section(vehicle, real: dict[str, OfflineRun], paper: dict[tuple[s
         pdp = paper[(c, True)].runs["dp"]
         paid, _ = evaluate(vehicle, run.demand, pdp.strategy.controls, run.soe0, run.s_ref)
         paid_gap = 100.0 * (paid.fuel_corrected_g - dp.fuel_corrected_g) / dp.fuel_corrected_g
-        md.append(f"| {c} | {dp.fuel_corrected_l_per_100km:.3f} | {dp.engine_starts} | "
-                  f"{run.gap_to_dp_pct('cvx'):+.3f} | {run.gap_to_dp_pct('pmp'):+.3f} | "
-                  f"{run.runs['pmp'].score.engine_starts} | {breaches} | {pdp.score.engine_starts} | {paid_gap:+.2f} |")
+        def gap(m: str) -> str:
+            g = run.gap_to_dp_pct(m)
+            return "failed" if g is None else f"{g:+.3f}"
+
+        def starts(m: str) -> str:
+            return str(run.runs[m].score.engine_starts) if m in run.runs else "-"
+
+        md.append(f"| {c} | {dp.fuel_corrected_l_per_100km:.3f} | {dp.engine_starts} | {gap('cvx')} | {gap('pmp')} | "
+                  f"{starts('pmp')} | {gap('ecms')} | {starts('ecms')} | {breaches} | {pdp.score.engine_starts} | "
+                  f"{paid_gap:+.2f} |")
     return md + [""]
 
 
