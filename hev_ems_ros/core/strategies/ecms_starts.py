@@ -216,8 +216,8 @@ class StartRule:
 
     def controls(self, out) -> Controls:
         u, te, on = out[0], out[1], out[4]
-        c_off = dp._controls_with_extremes(self.table_off, u, self.co, te, self.demand, True)[0]
-        c_on = dp._controls_with_extremes(self.table_on, u, self.cn, te, self.demand, False)[0]
+        c_off = dp.controls_from_indices(self.table_off, u, self.co, te, True)[0]
+        c_on = dp.controls_from_indices(self.table_on, u, self.cn, te, False)[0]
         return Controls.from_arrays(on, np.where(on, c_on.engine_torque_nm, c_off.engine_torque_nm),
                                     np.where(on, c_on.motor_torque_nm, c_off.motor_torque_nm),
                                     np.where(on, c_on.brake_torque_nm, c_off.brake_torque_nm))
