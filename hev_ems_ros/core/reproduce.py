@@ -194,11 +194,11 @@ def _realistic_section(vehicle, real: dict[str, OfflineRun], paper: dict[tuple[s
         pdp = paper[(c, True)].runs["dp"]
         paid, _ = evaluate(vehicle, run.demand, pdp.strategy.controls, run.soe0, run.s_ref)
         paid_gap = 100.0 * (paid.fuel_corrected_g - dp.fuel_corrected_g) / dp.fuel_corrected_g
-        def gap(m: str) -> str:
+        def gap(m: str, run: OfflineRun = run) -> str:
             g = run.gap_to_dp_pct(m)
             return "failed" if g is None else f"{g:+.3f}"
 
-        def starts(m: str) -> str:
+        def starts(m: str, run: OfflineRun = run) -> str:
             return str(run.runs[m].score.engine_starts) if m in run.runs else "-"
 
         md.append(f"| {c} | {dp.fuel_corrected_l_per_100km:.3f} | {dp.engine_starts} | {gap('cvx')} | {gap('pmp')} | "

@@ -139,6 +139,7 @@ class StartRule:
         lo, hi = (float(v) for v in bat.soe_limits)
         self.battery = (*(np.asarray(v, dtype=float) for v in (soc_l, ocv_l, rd_l, rc_l)), float(bat.voltage_min_v),
                         float(bat.voltage_max_v), lo, hi, float(bat.energy_j))
+        self.energy_j = float(bat.energy_j)
         self.dt = np.ascontiguousarray(demand.dt_s, dtype=float)
         if self.dt.size and float(np.max(np.abs(self.dt - self.dt[0]))) > 1e-6:
             from ..errors import UserError
@@ -285,7 +286,7 @@ def resolve_jump(rule: StartRule, s1: float, s2: float, target: float, fallback:
     Returns (s*, s1, s2, switching step, final SoE, run output, info)."""
     from ..errors import InfeasibleError, SolverError
 
-    e_per_g = float(rule.battery[-1]) / rule.lhv
+    e_per_g = rule.energy_j / rule.lhv
     best, errors = None, []
     for side in (s1, s2):
         seq = rule.run(side)[1][4]
@@ -335,7 +336,7 @@ def solve_start_aware(rule: StartRule, target: float, s_hint: float):
     from ..errors import InfeasibleError
     from .ecms import _bisect, _switch
 
-    e_per_g = float(rule.battery[-1]) / rule.lhv
+    e_per_g = rule.energy_j / rule.lhv
     found = []
     errors = []
     for name, bracket in (("hint", "near"), ("global", None)):
@@ -363,7 +364,7 @@ def solve_start_aware(rule: StartRule, target: float, s_hint: float):
         raise InfeasibleError("start-aware ECMS: no equivalence factor meets the final SoE target ("
                               + "; ".join(errors) + ")")
     corrected, name, res = min(found, key=lambda f: f[0])
-    info = dict(res[6])
+    info: dict = dict(res[6])
     info["search"] = name
     info["searches"] = {f[1]: {"equivalence_factor": f[2][0], "fuel_corrected_g": f[0]} for f in found}
     if errors:

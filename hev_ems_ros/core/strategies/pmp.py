@@ -584,9 +584,10 @@ def _plant_window_check(vehicle: Vehicle, model: ConvexModel, st: PmpSteps, dema
     violated, lo, hi = plant_power_window(vehicle, p_true, st.elec_power(te), moving, soe_model, soe_plant,
                                           dt_s=dt)
     f_lo, f_hi = battery_power_limits_w(model)
-    floor = st.p_aux_w
+    floor: np.ndarray | float = st.p_aux_w
     if soe_plant is not None:  # where the plant cannot even supply the accessories (on soe_min)
-        floor = np.minimum(st.p_aux_w, plant_limits_w(vehicle, soe_model, soe_plant, dt)[1] * (1.0 - PLANT_WINDOW_MARGIN))
+        plant_hi = plant_limits_w(vehicle, soe_model, soe_plant, dt)[1]
+        floor = np.minimum(st.p_aux_w, plant_hi * (1.0 - PLANT_WINDOW_MARGIN))
     hi = np.maximum(np.minimum(f_hi, hi), floor)  # never below what the accessories need at T_e = 0 (as above)
     lo = np.minimum(np.maximum(f_lo, lo), 0.0)
     if window is not None:
