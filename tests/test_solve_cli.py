@@ -42,8 +42,7 @@ def test_solve_all_methods_json_contract_and_export(short_cycle, tmp_path, capsy
     assert "optimality_warning" in data
     for name, r in data["results"].items():
         assert PER_METHOD <= set(r), name
-        if name != "ecms":  # ecms has no start model yet: test_solve_ecms_keeps_the_min_times
-            assert r["feasible"] is True, name
+        assert r["feasible"] is True, name
     assert "equivalence_factor" in data["results"]["pmp"]
     # DP is the reference: the others are no cheaper than it beyond the charge-correction noise
     dp = data["results"]["dp"]["fuel_corrected_l_per_100km"]
@@ -59,7 +58,6 @@ def test_solve_all_methods_json_contract_and_export(short_cycle, tmp_path, capsy
     assert soe[-1] == pytest.approx(data["results"]["dp"]["soe_final"], abs=1e-7)
 
 
-@pytest.mark.xfail(strict=True, reason="ecms has no start model yet (issue 10): it breaches the min on/off times")
 def test_solve_ecms_keeps_the_min_times(short_cycle, capsys):
     r = run_json(capsys, "--cycle", str(short_cycle), "--method", "ecms")["results"]["ecms"]
     assert r["min_time_violations"] == 0 and r["feasible"] is True

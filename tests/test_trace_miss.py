@@ -45,9 +45,7 @@ def test_trace_miss_needs_more_than_engine_machine_and_battery(vehicle):
     assert np.all(t[t > 0] <= miss.deliverable_torque_nm[t > 0] * (1 + 1e-6) + 1e-6)
 
 
-@pytest.mark.parametrize("start_cost", [
-    False, pytest.param(True, marks=pytest.mark.xfail(strict=True, reason="ecms has no start model yet (issue 10): "
-                                                      "the cranking energy it does not plan for leaves a step unmet"))])
+@pytest.mark.parametrize("start_cost", [False, True])
 def test_insight_us06_every_method_the_same_rule(insight, start_cost):
     insight = insight if start_cost else insight.without_start_cost()
     demand = compute_demand(load_cycle("us06"), insight)
