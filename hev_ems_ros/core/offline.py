@@ -118,11 +118,16 @@ class OfflineRun:
                 f"it is not the optimum of this plant here")
 
     def correction_notes(self) -> list[str]:
-        """One note per method that is feasible but too far from the SoE target to be compared with the DP."""
-        return [f"{m} ends at SoE {r.score.soe_final:.4f}, {r.score.soe_final - self.soe0:+.4f} from the target: "
-                f"beyond {CORRECTION_TRUSTED_SOE} the linear charge correction is only indicative, so it is not "
-                f"held against the DP (optimality_warning)"
-                for m, r in self.runs.items() if m != "dp" and r.feasible and not self.comparable(m)]
+        """One note per method that is feasible but too far from the SoE target to be compared with the DP,
+        and one for a convex program the solver solved only to reduced accuracy."""
+        inaccurate = [f"{m}: the solver reached only its reduced accuracy (Clarabel 'optimal_inaccurate'); "
+                      f"the result is scored on the plant as the others" for m, r in self.runs.items()
+                      if r.strategy.info.get("status") == "optimal_inaccurate"]
+        return inaccurate + [
+            f"{m} ends at SoE {r.score.soe_final:.4f}, {r.score.soe_final - self.soe0:+.4f} from the target: "
+            f"beyond {CORRECTION_TRUSTED_SOE} the linear charge correction is only indicative, so it is not "
+            f"held against the DP (optimality_warning)"
+            for m, r in self.runs.items() if m != "dp" and r.feasible and not self.comparable(m)]
 
     def to_dict(self) -> dict[str, Any]:
         results = {}

@@ -487,7 +487,7 @@ def _solve_pass(data: StepData, model: ConvexModel, soe0: float, target: float, 
     problem, v = build_problem(data, model, soe0, target, soe_limits, brake_reward)
     setup_s = time.perf_counter() - t0
     try:
-        with warnings.catch_warnings():  # cvxpy warns on inaccurate solutions: we raise SolverError instead
+        with warnings.catch_warnings():  # cvxpy warns on inaccurate solutions: info["status"] reports them
             warnings.simplefilter("ignore", UserWarning)
             problem.solve(solver=cp.CLARABEL, **(solver_options or {}))
     except cp.error.SolverError as exc:
@@ -496,7 +496,9 @@ def _solve_pass(data: StepData, model: ConvexModel, soe0: float, target: float, 
     if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
         raise InfeasibleError(f"convex program infeasible (solver status {status}) although every per-step check "
                               f"passed: the SoE window and target {target:g} cannot be met together")
-    if status != cp.OPTIMAL:
+    # "optimal_inaccurate" (Clarabel's AlmostSolved: the reduced tolerances met, no progress to the full ones;
+    # seen on long, stiff cycles): kept, info "status" says so, and scored on the plant like every method
+    if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
         raise SolverError(f"convex program: Clarabel status {status!r} (wanted 'optimal')")
     stats = problem.solver_stats
     ti = v["ti"].value * T_SCALE_NM
@@ -524,7 +526,8 @@ def solve_convex(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_on=
     ``soe0``. ``solver_options`` go to Clarabel (e.g. ``{"max_iter": 50}``).
     Raises UserError (bad arguments), InfeasibleError (a step's torque or battery demand beyond the
     limits, SoE target out of reach: checked before the solver, the message names the step, time and
-    limit) and SolverError (any status other than ``optimal``, named).
+    limit) and SolverError (any status other than ``optimal`` or ``optimal_inaccurate``, named; the latter
+    is kept, ``info["status"]`` says so).
 
     ``respect_plant_battery`` (the plant-window pass, as in PMP): the frozen battery (Eq. 22-24, mean R)
     and the fitted P_e allow battery powers the plant cannot deliver (SoE-dependent OCV and R, R_dis >
