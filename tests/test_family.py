@@ -93,3 +93,25 @@ def test_dp_is_not_beaten_on_the_family():
                else random_cycle(100 + i, RandomCycleSpec(duration_s=500)))
         worst.append((check_pair(veh, cyc), veh.name, cyc.name))
     print("largest DP - min(others), %:", max(worst))
+
+
+def test_a_method_far_from_the_soe_target_is_noted_not_compared():
+    # the linear charge correction is trusted only near the target: a method 0.02 off is not held against the
+    # DP (no optimality warning however low its corrected fuel), and a note names it
+    import dataclasses
+
+    from hev_ems_ros.core.offline import CORRECTION_TRUSTED_SOE
+    from hev_ems_ros.core.vehicle import load_vehicle
+
+    veh = load_vehicle()
+    cyc = random_cycle(5, RandomCycleSpec(duration_s=150))
+    run = solve_offline(veh, compute_demand(cyc, veh), ("pmp", "dp"), progress=False)
+    assert run.comparable("pmp") == (abs(run.runs["pmp"].score.soe_final - run.soe0) <= CORRECTION_TRUSTED_SOE)
+    pmp = run.runs["pmp"]
+    cheap = dataclasses.replace(pmp.score, soe_final=run.soe0 - 0.02,
+                                fuel_corrected_g=0.5 * run.runs["dp"].score.fuel_corrected_g)
+    run.runs["pmp"] = dataclasses.replace(pmp, score=cheap)
+    assert not run.comparable("pmp") and run.optimality_warning is None
+    assert any(n.startswith("pmp ends at SoE") for n in run.to_dict()["notes"])
+    run.runs["pmp"] = dataclasses.replace(pmp, score=dataclasses.replace(cheap, soe_final=run.soe0))
+    assert run.comparable("pmp") and "pmp" in (run.optimality_warning or "")
