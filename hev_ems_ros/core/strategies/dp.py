@@ -699,6 +699,21 @@ def _forward(soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min
 # ---------------------------------------------------------------------------------------------
 
 
+def soe_grid(bat, n_soe: int) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple]:
+    """The DP's SoE grid over the battery's window (step, nodes, OCV / R_dis / R_chg at the nodes) and the
+    battery arguments of the kernels (scalar tables, voltage limits, window, energy), for every DP variant."""
+    lo, hi = (float(v) for v in bat.soe_limits)
+    soc_l, ocv_l, rd_l, rc_l = bat.scalar_tables()
+    tab_soc, tab_ocv, tab_rd, tab_rc = (np.asarray(v, dtype=float) for v in (soc_l, ocv_l, rd_l, rc_l))
+    v_min, v_max, e_max = float(bat.voltage_min_v), float(bat.voltage_max_v), float(bat.energy_j)
+    ds = (hi - lo) / (n_soe - 1)
+    grid = lo + np.arange(n_soe) * ds
+    grid_ocv = np.array([interp_scalar(soc_l, ocv_l, s) for s in grid])
+    grid_rd = np.array([interp_scalar(soc_l, rd_l, s) for s in grid])
+    grid_rc = np.array([interp_scalar(soc_l, rc_l, s) for s in grid])
+    return ds, grid, grid_ocv, grid_rd, grid_rc, (tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max)
+
+
 def _progress_bar(progress, total: int):
     if progress is False:
         return None
@@ -799,15 +814,7 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
         if table.extremes is not None:  # (their battery power has no cranking power: none at the start step)
             table.extremes.kind[0] = 0
     n_steps = cnt.size
-    soc_l, ocv_l, rd_l, rc_l = bat.scalar_tables()
-    tab_soc, tab_ocv, tab_rd, tab_rc = (np.asarray(v, dtype=float) for v in (soc_l, ocv_l, rd_l, rc_l))
-    v_min, v_max, e_max = float(bat.voltage_min_v), float(bat.voltage_max_v), float(bat.energy_j)
-    ds = (hi - lo) / (n_soe - 1)
-    grid = lo + np.arange(n_soe) * ds
-    grid_ocv = np.array([interp_scalar(soc_l, ocv_l, s) for s in grid])
-    grid_rd = np.array([interp_scalar(soc_l, rd_l, s) for s in grid])
-    grid_rc = np.array([interp_scalar(soc_l, rc_l, s) for s in grid])
-    battery_args = (tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max)
+    ds, grid, grid_ocv, grid_rd, grid_rc, battery_args = soe_grid(bat, n_soe)
 
     j_all = np.empty((n_steps + 1, n_soe))
     m_all = np.empty(n_steps + 1, dtype=np.int64)

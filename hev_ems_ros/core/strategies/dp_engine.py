@@ -38,7 +38,6 @@ import numpy as np
 from ..errors import InfeasibleError, UserError
 from ..plant import Controls
 from ..trace_miss import find_trace_miss
-from ..vehicle.maps import interp_scalar
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
 from .dp import (
@@ -58,6 +57,7 @@ from .dp import (
     candidate_controls,
     numba,
     plant_checked_info,
+    soe_grid,
     with_extra_power,
 )
 
@@ -407,15 +407,8 @@ def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_
     n_off, n_on = run_steps(start.min_off_s, step_dt), run_steps(start.min_on_s, step_dt)
     n_st = n_off + n_on
     e0 = n_off - 1  # off_{n_off}: the off-run before the first start is exempt
-    soc_l, ocv_l, rd_l, rc_l = bat.scalar_tables()
-    tab_soc, tab_ocv, tab_rd, tab_rc = (np.asarray(v, dtype=float) for v in (soc_l, ocv_l, rd_l, rc_l))
-    v_min, v_max, e_max = float(bat.voltage_min_v), float(bat.voltage_max_v), float(bat.energy_j)
-    ds = (hi - lo) / (n_soe - 1)
-    grid = lo + np.arange(n_soe) * ds
-    grid_ocv = np.array([interp_scalar(soc_l, ocv_l, s) for s in grid])
-    grid_rd = np.array([interp_scalar(soc_l, rd_l, s) for s in grid])
-    grid_rc = np.array([interp_scalar(soc_l, rc_l, s) for s in grid])
-    battery_args = (tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max)
+    ds, grid, grid_ocv, grid_rd, grid_rc, battery_args = soe_grid(bat, n_soe)
+    v_min, v_max, e_max = battery_args[4], battery_args[5], battery_args[8]
     sf = float(start.fuel_g)
 
     j_all = np.empty((n_steps + 1, n_st, n_soe))
