@@ -38,7 +38,7 @@ INSIGHT = builtin_vehicle_path("insight")  # the bundled copy
 
 def cold_compile_s() -> float:
     code = ("import time; t = time.perf_counter(); from hev_ems_ros.core.strategies import dp; "
-            "print(dp._warm_up() + 0 * (time.perf_counter() - t))")
+            "print(dp.warm_up() + 0 * (time.perf_counter() - t))")
     with tempfile.TemporaryDirectory() as cache:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
@@ -67,7 +67,7 @@ def main() -> int:
     if args.cold:
         report["compile_cold_s"] = cold_compile_s()
     t0 = time.perf_counter()
-    report["compile_cached_s"] = dp._warm_up()
+    report["compile_cached_s"] = dp.warm_up()
     report["import_and_load_s"] = time.perf_counter() - t0
     runs = []
     for veh in vehicles():

@@ -87,7 +87,7 @@ def test_zero_cost_start_is_the_start_free_rule(vehicle, ece):
     the SoE window: on its edge the Viterbi's H, taken at the reference SoE, can differ from the run's.)"""
     free = ecms._Rule(vehicle.without_start_cost(), ece, 0.5, True, 31, 7, True)
     aware = StartRule(_with_start(vehicle, EngineStart(0.0, 0.0, 1.0, 1.0)), ece, 0.5, 31, 7, True)
-    ecms._warm_up()
+    ecms.warm_up()
     finals = set()
     for s in (2.6, 2.8, 2.9, 3.0):
         f_free, out_free = free.run(s)

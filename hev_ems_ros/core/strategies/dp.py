@@ -55,6 +55,7 @@ import sys
 import time
 from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
 
 from ..cycles import Demand
@@ -62,14 +63,20 @@ from ..errors import InfeasibleError, UserError
 from ..evaluate import evaluate
 from ..plant import Controls, torque_tolerance_nm
 from ..trace_miss import TraceMiss, find_trace_miss, unmet_beyond
-from ..vehicle.maps import _locate, interp_scalar
+from ..vehicle.maps import interp_scalar
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
-
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is a dependency
-    numba = None
+from .battery_kernels import (
+    BatteryExtremes,
+    battery_extremes,
+    ext_power,
+    interp,
+    limited_candidates,
+    next_soe,
+    njit,
+    no_extremes,
+    power_bounds,
+)
 
 DEFAULT_N_SOE = 2000
 SOE_NODE_ENERGY_J = 700.0  # the default grid is at least this fine in battery energy (large packs)
@@ -148,91 +155,6 @@ def _map_knots(vehicle: Vehicle, shaft_torque_nm: np.ndarray) -> np.ndarray:
     em_block = np.broadcast_to(em_nodes[None, :], (shaft_torque_nm.size, em_nodes.size))
     return np.concatenate([from_fuel, em_block], axis=1)
 
-
-
-@dataclass
-class BatteryExtremes:
-    """Per-step data for the battery-limited candidates (module docstring), as numba kernel arguments.
-
-    One monotone segment of machine torques per step: ``kind`` 1 = braking (T_e from full regeneration to
-    0, constant fuel ``fuel_const_g``, the rest on the friction brake), 2 = hybrid (engine on and driving,
-    T_e over the hybrid range, T_i = T_dem - k_em T_e), 0 = none. ``seg_t`` / ``seg_p``: the segment's ends
-    and the machine map's torque nodes inside it (sorted) with their P_batt; between two of them P_e(T_e) is
-    smooth. ``pos_*`` / ``neg_*``: the machine map at the step's speed (first stage of the bilinear
-    interpolation, rows over the torque nodes), ``fuel_*`` the fuel map at the engine's speed.
-    """
-
-    kind: np.ndarray  # (N,) int64
-    seg_t: np.ndarray  # (N, M)
-    seg_p: np.ndarray  # (N, M)
-    seg_n: np.ndarray  # (N,) int64
-    fuel_const_g: np.ndarray  # (N,)
-    t_dem: np.ndarray
-    ti_max: np.ndarray
-    dt: np.ndarray
-    w_e: np.ndarray
-    pos_nodes: np.ndarray  # motoring |T| nodes, or the loss map's signed torque nodes (loss_mode)
-    pos_rows: np.ndarray  # (N, P)
-    neg_nodes: np.ndarray
-    neg_rows: np.ndarray  # (N, Q)
-    fuel_nodes: np.ndarray
-    fuel_rows: np.ndarray  # (N, F)
-    loss_mode: int
-    k_em: float
-    p_aux_w: float
-    eta_floor: float
-
-    def args(self) -> tuple:
-        return (self.kind, self.seg_t, self.seg_p, self.seg_n, self.fuel_const_g, self.t_dem, self.ti_max, self.dt,
-                self.w_e, self.pos_nodes, self.pos_rows, self.neg_nodes, self.neg_rows, self.fuel_nodes,
-                self.fuel_rows, np.int64(self.loss_mode), float(self.k_em), float(self.p_aux_w), float(self.eta_floor))
-
-
-def _grid_rows(grid, x: np.ndarray) -> np.ndarray:
-    """The grid's first interpolation stage at each x (speed clipped): rows z(x, y_j) over its y nodes,
-    operation for operation as ``Grid.__call__``, so that interpolating a row in y gives its values."""
-    i, fx = _locate(grid.x, np.asarray(x, dtype=float), extrapolate=False)
-    z = grid.z
-    return np.ascontiguousarray(z[i, :] + (z[i + 1, :] - z[i, :]) * fx[:, None])
-
-
-def battery_extremes(vehicle: Vehicle, t: np.ndarray, dt: np.ndarray, w_e: np.ndarray, w_eng: np.ndarray,
-                     ti_max: np.ndarray, brake_ok: np.ndarray, brake_lo: np.ndarray, brake_fuel_gps: np.ndarray,
-                     hyb_ok: np.ndarray, hyb_lo: np.ndarray, hyb_hi: np.ndarray) -> BatteryExtremes:
-    """The segments of :class:`BatteryExtremes` from the DP's own blocks (``candidate_controls``)."""
-    em, eng = vehicle.machine, vehicle.engine
-    n = t.size
-    if em.loss_map is not None:
-        pos_grid = neg_grid = em.loss_map
-        nodes = np.asarray(em.loss_map.y, dtype=float)
-        loss_mode, floor = 1, -np.inf
-    else:
-        assert em.eta_motoring is not None and em.eta_generating is not None  # (the loader gives both or a loss map)
-        pos_grid, neg_grid = em.eta_motoring, em.eta_generating
-        nodes = np.concatenate([np.asarray(pos_grid.y, float), -np.asarray(neg_grid.y, float)])
-        loss_mode = 0
-        floor = -np.inf if pos_grid.floor is None else float(pos_grid.floor)
-        if (neg_grid.floor if neg_grid.floor is not None else -np.inf) != floor:  # pragma: no cover
-            raise UserError("DP: the machine's motoring and generating maps have different efficiency floors")
-    kind = np.where(brake_ok, 1, np.where(hyb_ok, 2, 0)).astype(np.int64)
-    lo = np.where(kind == 1, brake_lo, hyb_lo)
-    hi = np.where(kind == 1, 0.0, hyb_hi)
-    inner = np.broadcast_to(nodes[None, :], (n, nodes.size))
-    cand = np.concatenate([lo[:, None], hi[:, None], np.where((inner > lo[:, None]) & (inner < hi[:, None]), inner,
-                                                               np.inf)], axis=1)
-    cand[kind == 0] = np.inf
-    cand = np.sort(cand, axis=1)
-    seg_n = np.isfinite(cand).sum(axis=1).astype(np.int64)
-    seg_t = np.where(np.isfinite(cand), cand, 0.0)
-    seg_p = np.where(np.isfinite(cand), em.electric_power_w(np.broadcast_to(w_e[:, None], cand.shape), seg_t)
-                     + vehicle.accessory_power_w, np.inf)
-    return BatteryExtremes(
-        kind=kind, seg_t=np.ascontiguousarray(seg_t), seg_p=np.ascontiguousarray(seg_p), seg_n=seg_n,
-        fuel_const_g=np.where(kind == 1, brake_fuel_gps * dt, 0.0), t_dem=t.astype(float), ti_max=ti_max.astype(float),
-        dt=dt.astype(float), w_e=w_e.astype(float), pos_nodes=np.asarray(pos_grid.y, float),
-        pos_rows=_grid_rows(pos_grid, w_e), neg_nodes=np.asarray(neg_grid.y, float), neg_rows=_grid_rows(neg_grid, w_e),
-        fuel_nodes=np.asarray(eng.fuel_map.y, float), fuel_rows=_grid_rows(eng.fuel_map, w_eng), loss_mode=loss_mode,
-        k_em=float(em.speed_ratio_to_engine), p_aux_w=float(vehicle.accessory_power_w), eta_floor=floor)
 
 
 def candidate_controls(vehicle: Vehicle, demand: Demand, engine_onoff: bool = True, n_torque: int = DEFAULT_N_TORQUE,
@@ -335,213 +257,12 @@ def candidate_controls(vehicle: Vehicle, demand: Demand, engine_onoff: bool = Tr
     )
 
 
+
 # ---------------------------------------------------------------------------------------------
-# numba kernels (the battery rules of plant.ScalarPack, operation for operation)
+# numba kernels of the DP (the battery rules and the battery-limited candidates: battery_kernels.py)
 
 
-def _njit(*args, **kw):
-    if numba is None:  # pragma: no cover
-        raise UserError("the DP needs numba (pip install numba)")
-    return numba.njit(*args, cache=True, **kw)
-
-
-@_njit(inline="always")
-def _interp(xs, ys, x):
-    """plant/maps.interp_scalar: np.interp for one float, clipped at the ends."""
-    m = xs.size
-    if x <= xs[0]:
-        return ys[0]
-    if x >= xs[m - 1]:
-        return ys[m - 1]
-    i = np.searchsorted(xs, x, side="right") - 1
-    f = (x - xs[i]) / (xs[i + 1] - xs[i])
-    return ys[i] + (ys[i + 1] - ys[i]) * f
-
-
-@_njit(inline="always")
-def _bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max):
-    """ScalarPack.power_bounds: (P_lo, P_hi)."""
-    k = e_max / (ocv * dt)
-    i_hi_v = min(max((ocv - v_min) / r_d, 0.0), ocv / (2.0 * r_d))
-    i_lo_v = min((ocv - v_max) / r_c, 0.0)
-    i_hi_s = max((soe - lo) * k, 0.0)
-    i_lo_s = min((soe - hi) * k, 0.0)
-    i_hi = min(i_hi_v, i_hi_s)
-    i_lo = max(i_lo_v, i_lo_s)
-    return ocv * i_lo - r_c * i_lo * i_lo, ocv * i_hi - r_d * i_hi * i_hi
-
-
-@_njit(inline="always")
-def _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max):
-    """ScalarPack.step: the next SoE for battery power p."""
-    r = r_d if p > 0 else r_c
-    i = 2.0 * p / (ocv + math.sqrt(max(ocv * ocv - 4.0 * r * p, 0.0)))
-    nxt = soe - ocv * i * dt / e_max
-    if lo - 1e-12 <= nxt <= hi + 1e-12:
-        nxt = min(max(nxt, lo), hi)
-    return nxt
-
-
-@_njit(inline="always")
-def _lerp_axis(xs, ys, x, extrapolate):
-    """A Grid's second stage along y (``maps._locate``): clipped, or linear beyond the end cells."""
-    m = xs.size
-    if not extrapolate:
-        x = min(max(x, xs[0]), xs[m - 1])
-    i = np.searchsorted(xs, x, side="right") - 1
-    i = min(max(i, 0), m - 2)
-    f = (x - xs[i]) / (xs[i + 1] - xs[i])
-    return ys[i] + (ys[i + 1] - ys[i]) * f
-
-
-@_njit(inline="always")
-def _ext_power(ext, k, te):
-    """P_batt = P_e(T_e) + P_aux of step k (ElectricMachine.electric_power_w, operation for operation)."""
-    w_e = ext[8][k]
-    pm = te * w_e
-    if ext[15] == 1:
-        pe = 0.0 if te == 0.0 else pm + _lerp_axis(ext[9], ext[10][k], te, False)
-    elif pm > 0.0:
-        pe = pm / max(_lerp_axis(ext[9], ext[10][k], abs(te), False), ext[18])
-    elif pm < 0.0:
-        pe = pm * max(_lerp_axis(ext[11], ext[12][k], abs(te), False), ext[18])
-    else:
-        pe = 0.0
-    return pe + ext[17]
-
-
-@_njit(inline="always")
-def _ext_fuel(ext, k, te):
-    """Fuel over step k of the extreme at machine torque te (the fuel map at the engine's speed)."""
-    if ext[0][k] == 1:
-        return ext[4][k]
-    ti = min(max(ext[5][k] - ext[16] * te, 0.0), ext[6][k])
-    return max(_lerp_axis(ext[13], ext[14][k], ti, True), 0.0) * ext[7][k]
-
-
-@_njit(inline="always")
-def _ext_closed_form(ext, k, a, b, target):
-    """T_e in [a, b] with P_batt = target in closed form, where P_e is one smooth piece between a and b
-    (no map node inside: eta, or the loss, is linear in T there); NaN where it is not (0 or the eta
-    floor inside the bracket): the caller then iterates."""
-    w = ext[8][k]
-    pe = target - ext[17]
-    if w <= 0.0 or a < 0.0 < b:
-        return np.nan
-    if ext[15] == 1:  # loss map: P_e = T w + l0 + l1 T
-        la = _lerp_axis(ext[9], ext[10][k], a, False)
-        lb = _lerp_axis(ext[9], ext[10][k], b, False)
-        l1 = (lb - la) / (b - a)
-        l0 = la - l1 * a
-        return (pe - l0) / (w + l1)
-    floor = ext[18]
-    if a >= 0.0:  # motoring: P_e = T w / (c0 + c1 T)
-        ea = _lerp_axis(ext[9], ext[10][k], a, False)
-        eb = _lerp_axis(ext[9], ext[10][k], b, False)
-        if ea < floor or eb < floor or a == 0.0:
-            return np.nan
-        c1 = (eb - ea) / (b - a)
-        c0 = ea - c1 * a
-        den = w - pe * c1
-        return pe * c0 / den if den > 0.0 else np.nan
-    # generating, u = |T| in [-b, -a]: P_e = -u w (c0 + c1 u)
-    ua, ub = -b, -a
-    ea = _lerp_axis(ext[11], ext[12][k], ua, False)
-    eb = _lerp_axis(ext[11], ext[12][k], ub, False)
-    if ea < floor or eb < floor or ua == 0.0:
-        return np.nan
-    c1 = (eb - ea) / (ub - ua)
-    c0 = ea - c1 * ua
-    if c1 == 0.0:
-        return pe / (w * c0)
-    disc = (w * c0) * (w * c0) - 4.0 * w * c1 * pe
-    if disc < 0.0:
-        return np.nan
-    u = (-w * c0 + math.sqrt(disc)) / (2.0 * w * c1)
-    return -u
-
-
-@_njit(inline="always")
-def _ext_invert(ext, k, target, keep_below):
-    """(T_e, P_batt) on step k's segment with P_batt = target: P_batt <= target (``keep_below``) or >= it,
-    as ``plant._solve_torque``. Between the two map nodes around it P_e is one smooth piece: closed form
-    there, nudged by a few ulps onto the feasible side; Illinois where the closed form does not apply."""
-    n = ext[3][k]
-    ts = ext[1][k]
-    ps = ext[2][k]
-    j = np.searchsorted(ps[:n], target, side="right") - 1
-    j = min(max(j, 0), n - 2)
-    a, b = ts[j], ts[j + 1]
-    pa, pb = ps[j], ps[j + 1]
-    if pa >= target:
-        return a, pa
-    if pb <= target:
-        return b, pb
-    x = _ext_closed_form(ext, k, a, b, target)
-    if a <= x <= b:
-        px = _ext_power(ext, k, x)
-        step = 1e-13 * max(1.0, abs(x))
-        for _ in range(12):
-            if (px <= target) if keep_below else (px >= target):
-                if target - 1e-6 <= px <= target + 1e-6:
-                    return x, px
-                break
-            x = min(max(x - step if keep_below else x + step, a), b)
-            px = _ext_power(ext, k, x)
-            step *= 4.0
-        if keep_below and px <= target:
-            a, pa = x, px
-        elif not keep_below and px >= target:
-            b, pb = x, px
-    fa, fb = pa - target, pb - target
-    side = 0
-    for _ in range(100):
-        if b - a <= 1e-12 * max(1.0, abs(a)) or (keep_below and target - pa < 1e-6) or \
-                (not keep_below and pb - target < 1e-6):
-            break
-        x = a - fa * (b - a) / (fb - fa)
-        if not (a < x < b):
-            x = 0.5 * (a + b)
-        px = _ext_power(ext, k, x)
-        if px <= target:
-            a, pa, fa = x, px, px - target
-            if side == -1:
-                fb *= 0.5
-            side = -1
-        else:
-            b, pb, fb = x, px, px - target
-            if side == 1:
-                fa *= 0.5
-            side = 1
-    if keep_below:
-        return a, pa
-    return b, pb
-
-
-@_njit(inline="always")
-def _extremes(ext, k, p_lo, p_hi):
-    """The battery-limited candidates of step k at an SoE with power bounds (p_lo, p_hi):
-    (P_batt, fuel, T_e) of the discharge-side one (hybrid: most electric traction) and of the charge-side
-    one (most regeneration / charge the battery accepts); P_batt NaN where absent (the limit does not cut
-    the segment)."""
-    nan = np.nan
-    p1 = f1 = t1 = p2 = f2 = t2 = nan
-    kind = ext[0][k]
-    n = ext[3][k]
-    if kind == 0 or n < 2:
-        return p1, f1, t1, p2, f2, t2
-    ps = ext[2][k]
-    pmin, pmax = ps[0], ps[n - 1]
-    if kind == 2 and pmin <= p_hi < pmax:
-        t1, p1 = _ext_invert(ext, k, p_hi, True)
-        f1 = _ext_fuel(ext, k, t1)
-    if pmin < p_lo <= pmax:
-        t2, p2 = _ext_invert(ext, k, p_lo, False)
-        f2 = _ext_fuel(ext, k, t2)
-    return p1, f1, t1, p2, f2, t2
-
-
-@_njit(inline="always")
+@njit(inline="always")
 def _ctg(j_next, m_next, b_next, jb_next, lo, ds, s):
     """Cost-to-go at SoE s: linear on the grid, between (b, J(b)) and node m below node m, inf below b."""
     if s < b_next - 1e-12:
@@ -563,15 +284,15 @@ def _ctg(j_next, m_next, b_next, jb_next, lo, ds, s):
     return jb_next + (j_next[m_next] - jb_next) * f
 
 
-@_njit(inline="always")
+@njit(inline="always")
 def _best_at(soe, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max,
              j_next, m_next, b_next, jb_next, ds, ext, k):
     """(best cost, best control index, max next SoE over the feasible controls, T_e and fuel of the best
     when it is a battery-limited extreme) at one SoE. Extremes have the indices cnt and cnt + 1."""
-    ocv = _interp(tab_soc, tab_ocv, soe)
-    r_d = _interp(tab_soc, tab_rd, soe)
-    r_c = _interp(tab_soc, tab_rc, soe)
-    p_lo, p_hi = _bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max)
+    ocv = interp(tab_soc, tab_ocv, soe)
+    r_d = interp(tab_soc, tab_rd, soe)
+    r_c = interp(tab_soc, tab_rc, soe)
+    p_lo, p_hi = power_bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max)
     best = np.inf
     arg = -1
     smax = -np.inf
@@ -579,20 +300,20 @@ def _best_at(soe, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min,
         p = power[u]
         if p > p_hi or p < p_lo:
             continue
-        s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+        s2 = next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
         smax = max(smax, s2)
         c = fuel[u] + _ctg(j_next, m_next, b_next, jb_next, lo, ds, s2)
         if c < best:
             best = c
             arg = u
-    p1, f1, t1, p2, f2, t2 = _extremes(ext, k, p_lo, p_hi)
+    p1, f1, t1, p2, f2, t2 = limited_candidates(ext, k, p_lo, p_hi)
     te_x = np.nan
     fuel_x = np.nan
     for e in range(2):
         p = p1 if e == 0 else p2
         if not (p_lo <= p <= p_hi):  # (NaN: absent)
             continue
-        s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+        s2 = next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
         smax = max(smax, s2)
         f = f1 if e == 0 else f2
         c = f + _ctg(j_next, m_next, b_next, jb_next, lo, ds, s2)
@@ -604,7 +325,7 @@ def _best_at(soe, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min,
     return best, arg, smax, te_x, fuel_x
 
 
-@_njit(parallel=True)
+@njit(parallel=True)
 def _backward_step(fuel, power, cnt, dt, grid_ocv, grid_rd, grid_rc, tab_soc, tab_ocv, tab_rd, tab_rc,
                    v_min, v_max, lo, hi, e_max, j_next, m_next, b_next, jb_next, ds, j_out, smax_out, ext, k):
     n = j_out.size
@@ -613,7 +334,7 @@ def _backward_step(fuel, power, cnt, dt, grid_ocv, grid_rd, grid_rc, tab_soc, ta
         ocv = grid_ocv[j]
         r_d = grid_rd[j]
         r_c = grid_rc[j]
-        p_lo, p_hi = _bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max)
+        p_lo, p_hi = power_bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max)
         best = np.inf
         smax = -np.inf
         ocv2 = ocv * ocv
@@ -624,7 +345,7 @@ def _backward_step(fuel, power, cnt, dt, grid_ocv, grid_rd, grid_rc, tab_soc, ta
             p = power[u]
             if p > p_hi or p < p_lo:
                 continue
-            # _next_soe rearranged (one division; equal to it within rounding, the forward pass uses it exactly)
+            # next_soe rearranged (one division; equal to it within rounding, the forward pass uses it exactly)
             s2 = soe - p * gain / (ocv + math.sqrt(max(ocv2 - (four_rd if p > 0 else four_rc) * p, 0.0)))
             if lo - 1e-12 <= s2 <= hi + 1e-12:
                 s2 = min(max(s2, lo), hi)
@@ -634,12 +355,12 @@ def _backward_step(fuel, power, cnt, dt, grid_ocv, grid_rd, grid_rc, tab_soc, ta
             c = fuel[u] + _ctg(j_next, m_next, b_next, jb_next, lo, ds, s2)
             best = min(best, c)
         if ext[0][k] != 0:
-            p1, f1, _, p2, f2, _ = _extremes(ext, k, p_lo, p_hi)
+            p1, f1, _, p2, f2, _ = limited_candidates(ext, k, p_lo, p_hi)
             for e in range(2):
                 p = p1 if e == 0 else p2
                 if not (p_lo <= p <= p_hi):
                     continue
-                s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+                s2 = next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
                 smax = max(smax, s2)
                 if s2 < b_next - 1e-12:
                     continue
@@ -648,7 +369,7 @@ def _backward_step(fuel, power, cnt, dt, grid_ocv, grid_rd, grid_rc, tab_soc, ta
         smax_out[j] = smax
 
 
-@_njit
+@njit
 def _boundary(s_a, s_b, target, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
               e_max, j_next, m_next, b_next, jb_next, ds, ext, k):
     """Lowest SoE in [s_a, s_b] whose best reachable next SoE is >= target (bisection), and its cost."""
@@ -667,7 +388,7 @@ def _boundary(s_a, s_b, target, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, 
     return s_b, cost
 
 
-@_njit
+@njit
 def _forward(soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max,
              j_all, m_all, b_all, jb_all, ds, u_out, soe_out, ext, te_out, fuel_out):
     """From soe0, the control minimising fuel + cost-to-go at the actual SoE, step by step.
@@ -681,17 +402,17 @@ def _forward(soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min
         if arg < 0:
             return k
         u_out[k] = arg
-        ocv = _interp(tab_soc, tab_ocv, soe)
-        r_d = _interp(tab_soc, tab_rd, soe)
-        r_c = _interp(tab_soc, tab_rc, soe)
+        ocv = interp(tab_soc, tab_ocv, soe)
+        r_d = interp(tab_soc, tab_rd, soe)
+        r_c = interp(tab_soc, tab_rc, soe)
         if arg < cnt[k]:
             p = power[k, arg]
             fuel_out[k] = fuel[k, arg]
         else:
-            p = _ext_power(ext, k, te_x)
+            p = ext_power(ext, k, te_x)
             te_out[k] = te_x
             fuel_out[k] = fuel_x
-        soe = _next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
+        soe = next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
         soe_out[k] = soe
     return -1
 
@@ -729,17 +450,7 @@ def _progress_bar(progress, total: int):
 _COMPILED = False
 
 
-def _no_extremes(n: int) -> BatteryExtremes:
-    """Extremes data with none (``kind`` 0 everywhere), of the kernels' argument types."""
-    z1, z2 = np.zeros(n), np.zeros((n, 2))
-    nodes = np.array([0.0, 1.0])
-    return BatteryExtremes(kind=np.zeros(n, np.int64), seg_t=z2, seg_p=z2, seg_n=np.zeros(n, np.int64),
-                           fuel_const_g=z1, t_dem=z1, ti_max=z1, dt=z1, w_e=z1, pos_nodes=nodes, pos_rows=z2,
-                           neg_nodes=nodes, neg_rows=z2, fuel_nodes=nodes, fuel_rows=z2, loss_mode=0, k_em=1.0,
-                           p_aux_w=0.0, eta_floor=0.5)
-
-
-def _warm_up() -> float:
+def warm_up() -> float:
     """Compile (or load from the cache) the kernels on a 2-step toy problem; returns the seconds spent."""
     global _COMPILED
     if _COMPILED:
@@ -753,7 +464,7 @@ def _warm_up() -> float:
     dt = np.ones(1)
     jn = np.zeros(3)
     out, smax = np.zeros(3), np.zeros(3)
-    ext = _no_extremes(1).args()
+    ext = no_extremes(1).args()
     _backward_step(fuel[0], power[0], 1, f64(1.0), np.ones(3), np.ones(3), np.ones(3), tab, tab + 1, tab + 1,
                    tab + 1, f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), jn, 0, f64(0.0), f64(0.0), f64(0.5),
                    out, smax, ext, 0)
@@ -795,7 +506,7 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
     lo, hi = (float(v) for v in bat.soe_limits)
     if not lo <= soe0 <= hi:
         raise UserError(f"DP: initial SoE {soe0} outside the battery's soe_limits [{lo}, {hi}]")
-    compile_s = _warm_up()
+    compile_s = warm_up()
     start = vehicle.engine.start
     if start is not None and engine_onoff:  # start cost and min times: the engine state joins the state
         from .dp_engine import solve_dp_engine_states
@@ -807,7 +518,7 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
     miss = find_trace_miss(vehicle, demand, soe0)
     table = candidate_controls(vehicle, demand, engine_onoff, n_torque, n_brake, map_knots, battery_extremes, miss)
     fuel, power, cnt = table.compact()
-    ext = (table.extremes or _no_extremes(cnt.size)).args()
+    ext = (table.extremes or no_extremes(cnt.size)).args()
     dt = np.ascontiguousarray(demand.dt_s, dtype=float)
     if start is not None and dt.size:  # engine always on: one start, at step 0 (PLANT.md, Engine starts)
         _add_first_start(vehicle, demand, table, fuel, power, start, float(dt[0]))

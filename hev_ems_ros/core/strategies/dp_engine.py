@@ -40,22 +40,15 @@ from ..plant import Controls
 from ..trace_miss import find_trace_miss
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
+from .battery_kernels import ext_power, interp, limited_candidates, next_soe, njit, no_extremes, numba, power_bounds
 from .dp import (
     FINAL_SOE_RULE,
     SOE_EPS,
-    _bounds,
     _ctg,
-    _ext_power,
-    _extremes,
     _first_node_at_or_above,
-    _interp,
-    _next_soe,
-    _njit,
-    _no_extremes,
     _progress_bar,
     apply_extremes,
     candidate_controls,
-    numba,
     plant_checked_info,
     soe_grid,
     with_extra_power,
@@ -82,7 +75,7 @@ def _compact(valid: np.ndarray, *arrays: np.ndarray, fill: tuple[float, ...]):
 # numba kernels
 
 
-@_njit(inline="always")
+@njit(inline="always")
 def _offer(v, slot, e, fuel, s2, j_next, m_next, b_next, jb_next, lo, ds):
     """v[slot] = min(v[slot], fuel + cost-to-go of engine state e at SoE s2)."""
     if s2 < b_next[e] - 1e-12:
@@ -92,7 +85,7 @@ def _offer(v, slot, e, fuel, s2, j_next, m_next, b_next, jb_next, lo, ds):
         v[slot] = c
 
 
-@_njit(parallel=True)
+@njit(parallel=True)
 def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid_rd, grid_rc, v_min, v_max, lo, hi,
                      e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, j_out, scratch, x_off, x_on, x_start,
                      k):
@@ -107,7 +100,7 @@ def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid
         ocv = grid_ocv[j]
         r_d = grid_rd[j]
         r_c = grid_rc[j]
-        p_lo, p_hi = _bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max)
+        p_lo, p_hi = power_bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max)
         v = scratch[j]
         for t in range(n_st + 1):
             v[t] = np.inf
@@ -138,17 +131,17 @@ def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid
                 if lo - 1e-12 <= s2 <= hi + 1e-12:
                     s2 = min(max(s2, lo), hi)
                 _offer(v, n_st, n_off, fn[u] + start_fuel, s2, j_next, m_next, b_next, jb_next, lo, ds)
-        if any_x:  # the battery-limited extremes at this SoE (dp._extremes), per transition kind
+        if any_x:  # the battery-limited extremes at this SoE (bk.extremes), per transition kind
             for kind in range(3):
                 x = x_off if kind == 0 else (x_on if kind == 1 else x_start)
                 if x[0][k] == 0:
                     continue
-                p1, f1, _, p2, f2, _ = _extremes(x, k, p_lo, p_hi)
+                p1, f1, _, p2, f2, _ = limited_candidates(x, k, p_lo, p_hi)
                 for q in range(2):
                     p = p1 if q == 0 else p2
                     if not (p_lo <= p <= p_hi):  # (NaN: absent)
                         continue
-                    s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+                    s2 = next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
                     f = f1 if q == 0 else f2
                     if kind == 0:
                         for t in range(n_off):
@@ -170,7 +163,7 @@ def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid
             j_out[n_off + r, j] = best
 
 
-@_njit(inline="always")
+@njit(inline="always")
 def _best_extreme(x, k, soe, ocv, r_d, r_c, p_lo, p_hi, dt, lo, hi, e_max, j_next, m_next, b_next, jb_next, ds, e,
                   add_fuel):
     """(cost, which (0 discharge side, 1 charge side), T_e, fuel) of the better battery-limited extreme of
@@ -179,12 +172,12 @@ def _best_extreme(x, k, soe, ocv, r_d, r_c, p_lo, p_hi, dt, lo, hi, e_max, j_nex
     best, which, te_x, fuel_x = np.inf, -1, np.nan, np.nan
     if x[0][k] == 0:
         return best, which, te_x, fuel_x
-    p1, f1, t1, p2, f2, t2 = _extremes(x, k, p_lo, p_hi)
+    p1, f1, t1, p2, f2, t2 = limited_candidates(x, k, p_lo, p_hi)
     for q in range(2):
         p = p1 if q == 0 else p2
         if not (p_lo <= p <= p_hi):  # (NaN: absent)
             continue
-        s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+        s2 = next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
         if s2 < b_next[e] - 1e-12:
             continue
         f = f1 if q == 0 else f2
@@ -194,16 +187,16 @@ def _best_extreme(x, k, soe, ocv, r_d, r_c, p_lo, p_hi, dt, lo, hi, e_max, j_nex
     return best, which, te_x, fuel_x
 
 
-@_njit
+@njit
 def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max,
                 lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on, x_start, k):
     """(best cost, control index, mode, T_e, fuel) from engine state ``e`` at SoE ``soe``; mode MODE_OFF / ON /
     START. A battery-limited extreme has the index cnt or cnt + 1 of its transition; its machine torque and
     fuel (start fuel excluded) are returned, NaN otherwise."""
-    ocv = _interp(tab_soc, tab_ocv, soe)
-    r_d = _interp(tab_soc, tab_rd, soe)
-    r_c = _interp(tab_soc, tab_rc, soe)
-    p_lo, p_hi = _bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max)
+    ocv = interp(tab_soc, tab_ocv, soe)
+    r_d = interp(tab_soc, tab_rd, soe)
+    r_c = interp(tab_soc, tab_rc, soe)
+    p_lo, p_hi = power_bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max)
     best = np.inf
     arg = -1
     mode = -1
@@ -227,7 +220,7 @@ def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, ta
             p = po[u]
             if p > p_hi or p < p_lo:
                 continue
-            s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+            s2 = next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
             if s2 < b_next[t_off] - 1e-12:
                 continue
             c = fo[u] + _ctg(j_next[t_off], m_next[t_off], b_next[t_off], jb_next[t_off], lo, ds, s2)
@@ -245,7 +238,7 @@ def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, ta
             p = pns[u] if on_mode == 2 else pn[u]
             if p > p_hi or p < p_lo:
                 continue
-            s2 = _next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
+            s2 = next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)
             if s2 < b_next[t_on] - 1e-12:
                 continue
             c = fn[u] + sf + _ctg(j_next[t_on], m_next[t_on], b_next[t_on], jb_next[t_on], lo, ds, s2)
@@ -262,7 +255,7 @@ def _state_best(soe, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, ta
     return best, arg, mode, te_x, fuel_x
 
 
-@_njit
+@njit
 def _boundary_state(s_a, s_b, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc,
                     v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on,
                     x_start, k):
@@ -284,7 +277,7 @@ def _boundary_state(s_a, s_b, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, ta
     return s_b, c
 
 
-@_njit
+@njit
 def _forward_states(soe0, e0, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min,
                     v_max, lo, hi, e_max, n_off, n_on, j_all, m_all, b_all, jb_all, ds, u_out, mode_out, soe_out,
                     x_off, x_on, x_start, te_out, fuel_out):
@@ -302,13 +295,13 @@ def _forward_states(soe0, e0, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_s
             return k
         u_out[k] = arg
         mode_out[k] = mode
-        ocv = _interp(tab_soc, tab_ocv, soe)
-        r_d = _interp(tab_soc, tab_rd, soe)
-        r_c = _interp(tab_soc, tab_rc, soe)
+        ocv = interp(tab_soc, tab_ocv, soe)
+        r_d = interp(tab_soc, tab_rd, soe)
+        r_c = interp(tab_soc, tab_rc, soe)
         x = x_off if mode == 0 else (x_on if mode == 1 else x_start)
         cnt = co[k] if mode == 0 else cn[k]
         if arg >= cnt:
-            p = _ext_power(x, k, te_x)
+            p = ext_power(x, k, te_x)
             te_out[k] = te_x
             fuel_out[k] = fuel_x
         elif mode == 0:
@@ -326,7 +319,7 @@ def _forward_states(soe0, e0, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_s
             e = n_off + min(e - n_off + 1, n_on - 1)
         else:
             e = n_off
-        soe = _next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
+        soe = next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
         soe_out[k] = soe
     return -1
 
@@ -343,7 +336,7 @@ def _warm_up_states() -> None:
     j = np.zeros((3, 2, 3))
     m = np.zeros((2, 2), dtype=np.int64)
     b = np.zeros((2, 2))
-    x = _no_extremes(1).args()
+    x = no_extremes(1).args()
     _backward_states(one[0], one[0], 1, one[0], one[0], one[0], 1, f64(0.0), f64(1.0), np.ones(3), np.ones(3),
                      np.ones(3), f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), 1, 1, j[1], m[1], b[1], b[1],
                      f64(0.5), np.zeros((2, 3)), np.zeros((3, 3)), x, x, x, 0)

@@ -15,7 +15,7 @@ small-pack vehicle's US06 (tests/data/vehicle_small_pack.yaml) - a bound worth t
 numerically over a dense control set: the DP's candidate grid (``dp.candidate_controls``: engine off /
 on, the pure-electric and engine-only points, the maps' kinks) made dense (``n_torque`` hybrid points,
 ``n_brake`` regeneration levels) plus the battery-limited extremes at the step's actual SoE (the most
-regeneration / electric traction / charge the battery accepts there, ``dp._extremes``). Candidates the
+regeneration / electric traction / charge the battery accepts there, ``bk.extremes``). Candidates the
 battery cannot supply or absorb at that SoE are left out. The SoE is propagated with the plant's own
 battery rules (SoE-dependent OCV and R, Eq. 7 and 9), so the final SoE of the rule is the plant's.
 
@@ -44,6 +44,7 @@ from ..errors import InfeasibleError, UserError
 from ..plant import Controls
 from ..trace_miss import find_trace_miss
 from ..vehicle.model import Vehicle
+from . import battery_kernels as bk
 from . import dp
 from .base import StrategyResult
 
@@ -57,14 +58,14 @@ SOE_TOL = 1e-9
 S_REL_TOL = 1e-12
 
 
-@dp._njit(inline="always")
+@bk.njit(inline="always")
 def _chem(ocv, r_d, r_c, p):
     """OCV i for battery power p (Eq. 7, the plant's root)."""
     r = r_d if p > 0 else r_c
     return ocv * 2.0 * p / (ocv + np.sqrt(max(ocv * ocv - 4.0 * r * p, 0.0)))
 
 
-@dp._njit
+@bk.njit
 def best_candidate(k, w, ocv, r_d, r_c, p_lo, p_hi, p_add, fuel, power, cnt_k, ext, losses):
     """argmin of H over step k's candidates (``fuel``, ``power``: the compact table, ``cnt_k`` of them, then the
     battery-limited extremes ``ext``) whose battery power plus ``p_add`` (a start's cranking power, 0 else)
@@ -90,7 +91,7 @@ def best_candidate(k, w, ocv, r_d, r_c, p_lo, p_hi, p_add, fuel, power, cnt_k, e
         if h < best:
             best = h
             arg = u
-    p1, f1, t1, p2, f2, t2 = dp._extremes(ext, k, lo_c, hi_c)
+    p1, f1, t1, p2, f2, t2 = bk.limited_candidates(ext, k, lo_c, hi_c)
     te_x = np.nan
     f_x = 0.0
     p_x = 0.0
@@ -110,7 +111,7 @@ def best_candidate(k, w, ocv, r_d, r_c, p_lo, p_hi, p_add, fuel, power, cnt_k, e
     return best, arg, te_x, f_x, p_x, arg_near
 
 
-@dp._njit
+@bk.njit
 def ecms_step(k, s, soe, fuel, power, cnt, dt_k, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max, lhv,
               losses, ext):
     """One step of the map-exact rule at SoE ``soe`` and equivalence factor ``s``: the candidate of step k
@@ -119,10 +120,10 @@ def ecms_step(k, s, soe, fuel, power, cnt, dt_k, tab_soc, tab_ocv, tab_rd, tab_r
     < cnt[k] a table column, cnt[k] + e the extreme e; its P_batt (clipped to the bounds), fuel g, the
     extreme's T_e or NaN, the next SoE). Shared by the offline ``ecms`` method and the online EMS's
     ``rule: map`` (``map_rule.py``)."""
-    ocv = dp._interp(tab_soc, tab_ocv, soe)
-    r_d = dp._interp(tab_soc, tab_rd, soe)
-    r_c = dp._interp(tab_soc, tab_rc, soe)
-    p_lo, p_hi = dp._bounds(ocv, r_d, r_c, soe, dt_k, v_min, v_max, lo, hi, e_max)
+    ocv = bk.interp(tab_soc, tab_ocv, soe)
+    r_d = bk.interp(tab_soc, tab_rd, soe)
+    r_c = bk.interp(tab_soc, tab_rc, soe)
+    p_lo, p_hi = bk.power_bounds(ocv, r_d, r_c, soe, dt_k, v_min, v_max, lo, hi, e_max)
     w = s * dt_k / lhv  # g of fuel per W of battery power over the step
     _, arg, te_x, f_x, p_x, arg_near = best_candidate(k, w, ocv, r_d, r_c, p_lo, p_hi, 0.0, fuel, power, cnt[k], ext,
                                                   losses)
@@ -134,10 +135,10 @@ def ecms_step(k, s, soe, fuel, power, cnt, dt_k, tab_soc, tab_ocv, tab_rd, tab_r
     else:
         p = p_x
         f_out = f_x
-    return arg, p, f_out, te_x, dp._next_soe(ocv, r_d, r_c, soe, p, dt_k, lo, hi, e_max)
+    return arg, p, f_out, te_x, bk.next_soe(ocv, r_d, r_c, soe, p, dt_k, lo, hi, e_max)
 
 
-@dp._njit
+@bk.njit
 def _ecms_run(s1, s2, m_switch, soe0, fuel, power, cnt, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi,
               e_max, lhv, losses, ext, u_out, te_out, fuel_out, soe_out):
     """One forward run: s1 before step m_switch, s2 from it on. Returns the final SoE. ``losses``: the
@@ -290,8 +291,8 @@ def solve_ecms(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool =
     for name, v in (("soe0", soe0), ("soe_target", target)):
         if not lo <= v <= hi:
             raise UserError(f"ECMS: {name} = {v} is outside the battery's soe_limits [{lo}, {hi}]")
-    dp._warm_up()
-    _warm_up()
+    dp.warm_up()
+    warm_up()
     if engine_onoff and vehicle.engine.start is not None:
         from .ecms_starts import warm_up as warm_up_starts
 
@@ -332,14 +333,14 @@ def solve_ecms(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool =
 _COMPILED = False
 
 
-def _warm_up() -> float:
+def warm_up() -> float:
     """Compile (or load from numba's cache) the forward kernel on a toy problem."""
     global _COMPILED
     if _COMPILED:
         return 0.0
     t0 = time.perf_counter()
     tab = np.array([0.0, 1.0])
-    ext = dp._no_extremes(1).args()
+    ext = bk.no_extremes(1).args()
     _ecms_run(1.0, 1.0, 1, 0.5, np.zeros((1, 2)), np.zeros((1, 2)), np.array([1], np.int64), np.ones(1), tab, tab + 1,
               tab + 1, tab + 1, 0.0, 10.0, 0.0, 1.0, 1.0, 42600.0, False, ext, np.zeros(1, np.int64), np.zeros(1),
               np.zeros(1), np.zeros(1))

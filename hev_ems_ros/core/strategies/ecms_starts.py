@@ -31,6 +31,7 @@ import numpy as np
 from ..plant import Controls, engine_starts
 from ..trace_miss import find_trace_miss
 from ..vehicle.model import Vehicle
+from . import battery_kernels as bk
 from . import dp
 from .dp_engine import run_steps
 from .ecms import best_candidate
@@ -40,7 +41,7 @@ REFERENCE_PASSES = 4  # runs per evaluation at most: reference SoE = SoE_0, then
 INFEASIBLE_G = 1e6  # H (g) of a state whose candidates all miss the battery window at the reference SoE
 
 
-@dp._njit
+@bk.njit
 def _hamiltonians(s1, s2, m_switch, soe_ref, fo, po, co, xo, fn, pn, cn, xn, p_start, dt, tab_soc, tab_ocv, tab_rd,
                   tab_rc, v_min, v_max, lo, hi, e_max, lhv, losses, h_off, h_on, h_start):
     """Per step at the reference SoE ``soe_ref[k]``: min H (g) engine off, on, and on starting (+inf where the
@@ -48,10 +49,10 @@ def _hamiltonians(s1, s2, m_switch, soe_ref, fo, po, co, xo, fn, pn, cn, xn, p_s
     for k in range(co.size):
         s = s1 if k < m_switch else s2
         soe = soe_ref[k]
-        ocv = dp._interp(tab_soc, tab_ocv, soe)
-        r_d = dp._interp(tab_soc, tab_rd, soe)
-        r_c = dp._interp(tab_soc, tab_rc, soe)
-        p_lo, p_hi = dp._bounds(ocv, r_d, r_c, soe, dt[k], v_min, v_max, lo, hi, e_max)
+        ocv = bk.interp(tab_soc, tab_ocv, soe)
+        r_d = bk.interp(tab_soc, tab_rd, soe)
+        r_c = bk.interp(tab_soc, tab_rc, soe)
+        p_lo, p_hi = bk.power_bounds(ocv, r_d, r_c, soe, dt[k], v_min, v_max, lo, hi, e_max)
         w = s * dt[k] / lhv
         for q in range(3):
             if q == 0:
@@ -71,7 +72,7 @@ def _hamiltonians(s1, s2, m_switch, soe_ref, fo, po, co, xo, fn, pn, cn, xn, p_s
                 h_start[k] = h
 
 
-@dp._njit
+@bk.njit
 def _forced_run(s1, s2, m_switch, soe0, on_seq, fo, po, co, xo, fn, pn, cn, xn, p_start, dt, tab_soc, tab_ocv,
                 tab_rd, tab_rc, v_min, v_max, lo, hi, e_max, lhv, losses, u_out, te_out, fuel_out, soe_out, miss_out):
     """The rule with the engine state of every step fixed (``on_seq``; off before step 0): the best candidate
@@ -81,10 +82,10 @@ def _forced_run(s1, s2, m_switch, soe0, on_seq, fo, po, co, xo, fn, pn, cn, xn, 
     prev = False
     for k in range(co.size):
         s = s1 if k < m_switch else s2
-        ocv = dp._interp(tab_soc, tab_ocv, soe)
-        r_d = dp._interp(tab_soc, tab_rd, soe)
-        r_c = dp._interp(tab_soc, tab_rc, soe)
-        p_lo, p_hi = dp._bounds(ocv, r_d, r_c, soe, dt[k], v_min, v_max, lo, hi, e_max)
+        ocv = bk.interp(tab_soc, tab_ocv, soe)
+        r_d = bk.interp(tab_soc, tab_rd, soe)
+        r_c = bk.interp(tab_soc, tab_rc, soe)
+        p_lo, p_hi = bk.power_bounds(ocv, r_d, r_c, soe, dt[k], v_min, v_max, lo, hi, e_max)
         w = s * dt[k] / lhv
         on = on_seq[k]
         add = p_start[k] if (on and not prev) else 0.0
@@ -107,7 +108,7 @@ def _forced_run(s1, s2, m_switch, soe0, on_seq, fo, po, co, xo, fn, pn, cn, xn, 
             p = p_x + add
             te_out[k] = te_x
             fuel_out[k] = f_x
-        soe = dp._next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
+        soe = bk.next_soe(ocv, r_d, r_c, soe, p, dt[k], lo, hi, e_max)
         soe_out[k] = soe
         prev = on
     return soe
@@ -388,7 +389,7 @@ def warm_up() -> float:
 
     t0 = time.perf_counter()
     tab = np.array([0.0, 1.0])
-    x = dp._no_extremes(1).args()
+    x = bk.no_extremes(1).args()
     one, cnt, z = np.zeros((1, 2)), np.array([1], np.int64), np.zeros(1)
     common = (one, one, cnt, x, one, one, cnt, x, z, np.ones(1), tab, tab + 1, tab + 1, tab + 1, 0.0, 10.0, 0.0, 1.0,
               1.0, 42600.0, False)

@@ -29,7 +29,7 @@ from ..errors import UserError
 from ..trace_miss import find_trace_miss
 from ..vehicle.model import Vehicle
 from . import dp
-from .ecms import DEFAULT_N_BRAKE, DEFAULT_N_TORQUE, _warm_up, ecms_step
+from .ecms import DEFAULT_N_BRAKE, DEFAULT_N_TORQUE, ecms_step, warm_up
 
 
 class MapRule:
@@ -45,8 +45,8 @@ class MapRule:
         self.battery = (*(np.asarray(v, dtype=float) for v in (soc_l, ocv_l, rd_l, rc_l)), float(bat.voltage_min_v),
                         float(bat.voltage_max_v), lo, hi, float(bat.energy_j))
         self.lhv = float(vehicle.engine.fuel_lhv_j_per_g)
-        dp._warm_up()
-        _warm_up()
+        dp.warm_up()
+        warm_up()
 
     def decide(self, w: float, t_dem: float, gear: int, dt_s: float, soe: float, s: float,
                engine_onoff: bool = True) -> tuple[bool, float, float, float, float] | None:

@@ -30,7 +30,7 @@ from ..plant import Controls, engine_starts
 from ..vehicle.model import EngineStart, Vehicle
 from . import rule
 from .base import StrategyResult
-from .dp import _njit
+from .battery_kernels import njit
 from .dp_engine import run_steps
 from .pmp import (
     PmpSteps,
@@ -41,7 +41,7 @@ from .pmp import (
 )
 
 
-@_njit
+@njit
 def viterbi_onoff(c_off, c_on, c_start, n_off, n_on):
     """Minimum-cost on/off sequence: step costs ``c_off``/``c_on`` (+inf = not allowed), ``c_start[k]`` the
     extra cost of step k when the engine starts in it (added to ``c_on[k]``), runs at least ``n_on`` /
