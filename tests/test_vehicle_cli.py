@@ -130,3 +130,26 @@ def test_export_cli_json(tmp_path, capsys):
     data = json.loads(capsys.readouterr().out)
     assert data["vehicle"] == "honda_insight_2000" and len(data["files"]) == 7
     assert load_vehicle(data["files"][0]).battery.modules_in_series == 20
+
+
+def test_family_vehicle_by_name_loads_and_travels_in_a_bag(tmp_path, capsys):
+    from hev_ems_ros.core.vehicle.family import family_definition
+    from hev_ems_ros.core.vehicle.loader import load_vehicle_from_files, vehicle_files
+
+    veh = load_vehicle("family:11:14")
+    assert veh.name == "family_11_14" and veh.source == "family:11:14"
+    assert veh.definition["body"] == family_definition(11, 14)["body"]
+    # no file behind it: the bag's copy is the exported vehicle, and it loads back to the same maps
+    files = vehicle_files(veh)
+    back = load_vehicle_from_files(files, "family_11_14.yaml", tmp_path / "from_bag")
+    w = np.linspace(100.0, 600.0, 7)
+    t = np.linspace(-150.0, 150.0, 7)
+    np.testing.assert_allclose(back.machine.electric_power_w(w, t), veh.machine.electric_power_w(w, t), rtol=1e-9)
+    np.testing.assert_allclose(back.engine.fuel_rate_gps(w, np.abs(t)), veh.engine.fuel_rate_gps(w, np.abs(t)),
+                               rtol=1e-9)
+    assert back.battery.energy_j == pytest.approx(veh.battery.energy_j, rel=1e-12)
+    assert main(["vehicle", "show", "family:11:14", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["source"] == "family:11:14"
+    for bad in ("family:11", "family:a:b", "family:-1:3"):
+        assert main(["vehicle", "show", bad]) == 2
+        assert f"vehicle '{bad}'" in capsys.readouterr().err

@@ -30,6 +30,8 @@ from hev_ems_ros.core.errors import UserError
 from hev_ems_ros.core.vehicle import load_vehicle
 from hev_ems_ros.core.vehicle.model import RPM, Vehicle
 
+from ..core.vehicle.loader import VEHICLE_SPEC_HELP
+
 TABLE_ROWS = 10
 FIT_DESCRIPTIONS = {
     ("fuel", "quadratic"): "one quadratic per speed, P_fuel = a0 + a1 T_i + a2 T_i^2 (the paper's Eq. 25)",
@@ -53,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "range, with the coefficients interpolated in speed (evaluated at grid nodes and midpoints).",
     )
     p.add_argument("--vehicle", default=None, metavar="NAME|YAML",
-                   help="built-in vehicle name or vehicle YAML file (default: the built-in default vehicle)")
+                   help=f"{VEHICLE_SPEC_HELP} (default: default)")
     p.add_argument("--fit", choices=FITS, default=None,
                    help="model of both fuel and electric power: two_branch (max of two convex quadratics per "
                    "speed) or quadratic (the paper's single quadratic); default: the model's default "

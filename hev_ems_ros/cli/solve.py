@@ -9,6 +9,8 @@ from pathlib import Path
 from hev_ems_ros.core.errors import UserError
 from hev_ems_ros.core.offline import METHODS, export, solve_offline
 
+from ..core.vehicle.loader import VEHICLE_SPEC_HELP
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -17,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "plant: fuel (g, L/100 km, charge-corrected), SoE, CPU time. With on/off, cvx uses PMP's on/off "
         "sequence (the paper's PMP/CVX); ecms minimises the Hamiltonian on the original maps (a bound for the DP).")
     p.add_argument("--cycle", default="nedc", help="bundled cycle name or CSV file (default: nedc)")
-    p.add_argument("--vehicle", default=None, help="built-in vehicle name or YAML file (default: built-in)")
+    p.add_argument("--vehicle", default=None, help=f"{VEHICLE_SPEC_HELP} (default: default)")
     p.add_argument("--method", default="all", help="pmp, cvx, ecms, dp, all, or a comma list (default: all)")
     p.add_argument("--no-engine-onoff", action="store_true", help="engine always on (the paper's case 1)")
     p.add_argument("--soe0", type=float, default=0.5, help="initial SoE, also the final target (default 0.5)")

@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "dashboard). Finished cases are kept in DIR/cases.jsonl: running the same sweep again skips them. "
         "Writes DIR/results.csv, DIR/results.parquet and DIR/summary.png. Exit status 1 when a case failed.")
     p.add_argument("--vehicles", default="default",
-                   help="comma list of built-in names or YAML files (default: default)")
+                   help="comma list of built-in names, family:SEED:INDEX or YAML files (default: default)")
     p.add_argument("--cycles", default="nedc", help="comma list of bundled cycle names or CSV files (default: nedc)")
     p.add_argument("--methods", default="pmp,cvx,dp", help="comma list of pmp, cvx, dp, ecms (when available), online")
     p.add_argument("--param", action="append", default=[], metavar="NAME=V1,V2",

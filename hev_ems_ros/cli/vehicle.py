@@ -7,6 +7,8 @@ from pathlib import Path
 
 from hev_ems_ros.core.errors import UserError
 
+from ..core.vehicle.loader import VEHICLE_SPEC_HELP
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -18,11 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     actions = p.add_subparsers(dest="action", metavar="ACTION")
     show = actions.add_parser("show", help="print the vehicle's sanity figures")
     show.add_argument("vehicle", nargs="?", default=None, metavar="V",
-                      help="built-in name (default, insight) or vehicle YAML (default: the built-in default)")
+                      help=f"{VEHICLE_SPEC_HELP} (default: default)")
     show.add_argument("--json", action="store_true", help="print the figures as JSON")
     show.set_defaults(func=run_show)
     exp = actions.add_parser("export", help="write the vehicle as a hev-ems YAML plus CSV maps")
-    exp.add_argument("vehicle", metavar="V", help="built-in name or vehicle YAML")
+    exp.add_argument("vehicle", metavar="V", help=VEHICLE_SPEC_HELP)
     exp.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder (created)")
     exp.add_argument("--json", action="store_true", help='print JSON: {"vehicle", "files": [...]}')
     exp.set_defaults(func=run_export)

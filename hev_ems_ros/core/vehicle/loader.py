@@ -535,14 +535,20 @@ def builtin_vehicle_names() -> list[str]:
     return sorted(flat + folders)
 
 
+VEHICLE_SPEC_HELP = "built-in name (default, insight), family:SEED:INDEX (the seeded parametric family) or vehicle YAML"
+
+
 def load_vehicle(spec: str | Path | None = None) -> Vehicle:
-    """Load a vehicle: None or a built-in name (``default``) or a path to a YAML file."""
+    """Load a vehicle: None or a built-in name (``default``), ``family:SEED:INDEX`` (vehicle INDEX of the seeded
+    parametric family, ``vehicle/family.py``: the vehicles of docs/ONLINE_EMS.md) or a path to a YAML file."""
     spec = DEFAULT_VEHICLE if spec is None else spec
+    if isinstance(spec, str) and spec.startswith("family:"):
+        return _family_vehicle(spec)
     path = Path(spec)
     if path.suffix.lower() not in (".yaml", ".yml"):
         builtin = builtin_vehicle_path(str(spec))
         if builtin is None:
-            raise UserError(f"unknown vehicle {str(spec)!r}: give a YAML file or one of "
+            raise UserError(f"unknown vehicle {str(spec)!r}: give a YAML file, family:SEED:INDEX or one of "
                             f"{', '.join(builtin_vehicle_names())}")
         path = builtin
     text = read_text(path)
@@ -560,6 +566,20 @@ def load_vehicle(spec: str | Path | None = None) -> Vehicle:
     return vehicle
 
 
+def _family_vehicle(spec: str) -> Vehicle:
+    parts = spec.split(":")
+    try:
+        seed, index = (int(x) for x in parts[1:])
+    except ValueError:
+        raise UserError(f"vehicle {spec!r}: a family vehicle is family:SEED:INDEX with two integers, "
+                        "e.g. family:11:14") from None
+    if seed < 0 or index < 0:
+        raise UserError(f"vehicle {spec!r}: SEED and INDEX must be >= 0")
+    from .family import family_vehicle
+
+    return family_vehicle(seed, index)
+
+
 def default_vehicle() -> Vehicle:
     return load_vehicle(DEFAULT_VEHICLE)
 
@@ -570,7 +590,15 @@ _FILE_FIELDS = (("transmission", "efficiency_map"), ("engine", "fuel_map"), ("en
 
 
 def vehicle_files(vehicle: Vehicle) -> dict[str, bytes]:
-    """The vehicle's YAML and every CSV it names, as bytes keyed by file name (for self-contained bags)."""
+    """The vehicle's YAML and every CSV it names, as bytes keyed by file name (for self-contained bags).
+    A vehicle that has no file (``family:SEED:INDEX``) is exported first (``export.export_vehicle``)."""
+    if vehicle.source.startswith("family:"):
+        import tempfile
+
+        from .export import export_vehicle
+
+        with tempfile.TemporaryDirectory(prefix="hev_ems_vehicle_") as tmp:
+            return {p.name: p.read_bytes() for p in export_vehicle(vehicle, Path(tmp))}
     yaml_path = vehicle_yaml_path(vehicle)
     files = {yaml_path.name: yaml_path.read_bytes()}
     for section, key in _FILE_FIELDS:
