@@ -145,27 +145,32 @@ def _online_rows(vehicle, runs: dict[tuple[str, bool], OfflineRun], cycles) -> l
                        runs[(c, True)].soe0) for c in cycles]
 
 
+def _runs_table(heading: str, intro: str, columns: list[str], cells, online_rows: dict[str, list[dict]]) -> list[str]:
+    """A section of one row per online run: ``cells(row)`` gives the cells of ``columns``, then the targets."""
+    md = [heading, "", intro, "", "| " + " | ".join(columns + ["targets"]) + " |",
+          "|" + "---|" * (len(columns) + 1)]
+    rows = [r for per_vehicle in online_rows.values() for r in per_vehicle]
+    for r in rows:
+        md.append("| " + " | ".join(list(cells(r)) + ["met" if r["meets_targets"] else "MISSED"]) + " |")
+    met = sum(bool(r["meets_targets"]) for r in rows)
+    return md + ["", f"Targets met on {met} of {len(rows)} runs.", ""]
+
+
 def _online_section(online_rows: dict[str, list[dict]]) -> list[str]:
-    md = ["## Online EMS (adaptive equivalence factor) vs DP, every cycle and vehicle", "",
-          "The online strategy of `hev_ems_ros/core/strategies/adaptive.py` (docs/ONLINE_EMS.md), default parameters, "
-          "engine on/off, SoE 0.5 at the start, run one step at a time on the plant exactly as the simulator "
-          "node applies it (`online_eval.simulate_online`: Plant.step + OnlineEms.decide; `hev-ems run` gives "
-          "the same figures through ROS 2). Defaults were tuned on NEDC and WLTC only; the other cycles are "
-          "unseen. Targets: corrected fuel within 3 % of DP, final SoE within 0.02 of the start, SoE window "
-          "never left.", "",
-          "| vehicle | cycle | tuned on | gap to DP % | offline PMP gap % | final SoE | SoE min | SoE max | "
-          "decision p99 us | targets |", "|---|---|---|---|---|---|---|---|---|---|"]
-    met = total = 0
-    for rows in online_rows.values():
-        for r in rows:
-            total += 1
-            met += r["meets_targets"]
-            md.append(f"| {r['vehicle']} | {r['cycle']} | {'yes' if r['seen_in_tuning'] else 'unseen'} | "
-                      f"{r['gap_pct']:+.2f} | {r['pmp_offline_gap_pct']:+.2f} | {r['soe_final']:.4f} | "
-                      f"{r['soe_min']:.4f} | {r['soe_max']:.4f} | {r['decide_p99_us']:.0f} | "
-                      f"{'met' if r['meets_targets'] else 'MISSED'} |")
-    md += ["", f"Targets met on {met} of {total} runs.", ""]
-    return md
+    return _runs_table(
+        "## Online EMS (adaptive equivalence factor) vs DP, every cycle and vehicle",
+        "The online strategy of `hev_ems_ros/core/strategies/adaptive.py` (docs/ONLINE_EMS.md), default parameters, "
+        "engine on/off, SoE 0.5 at the start, run one step at a time on the plant exactly as the simulator "
+        "node applies it (`online_eval.simulate_online`: Plant.step + OnlineEms.decide; `hev-ems run` gives "
+        "the same figures through ROS 2). Defaults were tuned on NEDC and WLTC only; the other cycles are "
+        "unseen. Targets: corrected fuel within 3 % of DP, final SoE within 0.02 of the start, SoE window "
+        "never left.",
+        ["vehicle", "cycle", "tuned on", "gap to DP %", "offline PMP gap %", "final SoE", "SoE min", "SoE max",
+         "decision p99 us"],
+        lambda r: [r["vehicle"], r["cycle"], "yes" if r["seen_in_tuning"] else "unseen", f"{r['gap_pct']:+.2f}",
+                   f"{r['pmp_offline_gap_pct']:+.2f}", f"{r['soe_final']:.4f}", f"{r['soe_min']:.4f}",
+                   f"{r['soe_max']:.4f}", f"{r['decide_p99_us']:.0f}"],
+        online_rows)
 
 
 STAGES_PER_VEHICLE = 3  # the paper's model, the DP grid study, the online EMS (after the cycle solves)
@@ -208,25 +213,19 @@ def _realistic_section(vehicle, real: dict[str, OfflineRun], paper: dict[tuple[s
 
 
 def _online_start_section(online_rows: dict[str, list[dict]]) -> list[str]:
-    md = ["## Online EMS with start cost vs the start-aware DP, every cycle and vehicle", "",
-          "The online EMS with its defaults and the vehicle's start model (the start governor of "
-          "`hev_ems_ros/core/strategies/start_governor.py`, docs/ONLINE_EMS.md), against the start-aware DP. "
-          "Targets (issue 10): engine starts <= 1.5 x DP's + 3, no min-time breach but where the demand forced "
-          "it (pure electric could not meet it inside min_off_s: in brackets), corrected fuel within 3 % "
-          "of DP, final SoE within 0.02 of the start, SoE window never left.", "",
-          "| vehicle | cycle | gap to DP % | starts | DP starts | start fuel g | min-time breaches (forced) | "
-          "final SoE | targets |", "|---|---|---|---|---|---|---|---|---|"]
-    met = total = 0
-    for rows in online_rows.values():
-        for r in rows:
-            total += 1
-            met += r["meets_targets"]
-            md.append(f"| {r['vehicle']} | {r['cycle']} | {r['gap_pct']:+.2f} | {r['engine_starts']} | "
-                      f"{r['dp_engine_starts']} | {r['start_fuel_g']:.2f} | {r['min_time_violations']} "
-                      f"({r.get('forced_min_time_violations', 0)}) | "
-                      f"{r['soe_final']:.4f} | {'met' if r['meets_targets'] else 'MISSED'} |")
-    md += ["", f"Targets met on {met} of {total} runs.", ""]
-    return md
+    return _runs_table(
+        "## Online EMS with start cost vs the start-aware DP, every cycle and vehicle",
+        "The online EMS with its defaults and the vehicle's start model (the start governor of "
+        "`hev_ems_ros/core/strategies/start_governor.py`, docs/ONLINE_EMS.md), against the start-aware DP. "
+        "Targets (issue 10): engine starts <= 1.5 x DP's + 3, no min-time breach but where the demand forced "
+        "it (pure electric could not meet it inside min_off_s: in brackets), corrected fuel within 3 % "
+        "of DP, final SoE within 0.02 of the start, SoE window never left.",
+        ["vehicle", "cycle", "gap to DP %", "starts", "DP starts", "start fuel g", "min-time breaches (forced)",
+         "final SoE"],
+        lambda r: [r["vehicle"], r["cycle"], f"{r['gap_pct']:+.2f}", str(r["engine_starts"]),
+                   str(r["dp_engine_starts"]), f"{r['start_fuel_g']:.2f}",
+                   f"{r['min_time_violations']} ({r.get('forced_min_time_violations', 0)})", f"{r['soe_final']:.4f}"],
+        online_rows)
 
 
 def reproduce(out_dir: Path, vehicles=DEFAULT_VEHICLES, progress=print, cycles: tuple[str, ...] | None = None,
