@@ -24,6 +24,8 @@ hev_ems:
     integral_time_s: 10000.0
     # schedule the gain on the vehicle speed, Kp(v) = E_max / (G(v) tau) (false: one gain from the trips' mean G; the default since issue 11's family tuning, docs/ONLINE_EMS.md)
     gain_schedule: false
+    # schedule the gain on the vehicle speed while the start governor decides the engine state (a start model, engine_onoff and start_governor), whatever gain_schedule says (false: gain_schedule applies; docs/ONLINE_EMS.md, Engine starts)
+    governed_gain_schedule: true
     # lowest G(v) used for the gain, relative to the trips' mean G (caps Kp(v) at 1 / this times the nominal gain) [0.01, 1.0]
     gain_floor_rel: 0.25
     # lower bound of the adapted s, relative to s0 [0.0, 1.0]

@@ -114,8 +114,30 @@ def test_gain_is_scheduled_on_speed(vehicle, model, tuning):
         assert ems.kp_at(v) == pytest.approx(tuning.energy_j / (g_used * tau))
         assert ems.kp_at(v) <= ems.kp / floor * (1 + 1e-12)
     assert ems.kp_at(2.0) > ems.kp > ems.kp_at(130.0 / 3.6)
-    flat = make(vehicle, model, tuning, gain_schedule=False)
+    flat = make(vehicle, model, tuning, gain_schedule=False, governed_gain_schedule=False)
     assert flat.kp_at(2.0) == flat.kp_at(30.0) == pytest.approx(ems.kp)
+
+
+def test_governed_loop_keeps_the_speed_schedule(vehicle, model, tuning):
+    """With the start governor deciding the engine state the gain is the speed schedule's (governed_gain_schedule,
+    true by default) even with gain_schedule false; without the governor gain_schedule alone decides."""
+    assert vehicle.engine.start is not None  # the default vehicle has a start model
+    sched = make(vehicle, model, tuning, gain_schedule=True)
+    governed = make(vehicle, model, tuning, gain_schedule=False)
+    assert governed.gain_scheduled
+    for v in (0.0, 2.0, 8.0, 20.0, 36.0):
+        assert governed.kp_at(v) == pytest.approx(sched.kp_at(v))
+    assert governed.kp_at(2.0) > governed.kp_at(30.0)
+    for params in ({"start_governor": False}, {"engine_onoff": False}, {"governed_gain_schedule": False}):
+        flat = make(vehicle, model, tuning, gain_schedule=False, **params)
+        assert not flat.gain_scheduled
+        assert flat.kp_at(2.0) == flat.kp_at(30.0) == pytest.approx(flat.kp)
+    no_start = replace(vehicle, engine=replace(vehicle.engine, start=None))
+    paper = OnlineEms(no_start, params={"gain_schedule": False}, model=model, tuning=tuning)
+    assert not paper.gain_scheduled and paper.kp_at(2.0) == paper.kp_at(30.0)
+    # switched at run time like every parameter
+    governed.set_params({"governed_gain_schedule": False})
+    assert governed.kp_at(2.0) == governed.kp_at(30.0)
 
 
 def test_integral_accumulates_and_anti_windup_holds(vehicle, model, tuning):

@@ -124,6 +124,10 @@ PARAMETERS: dict[str, ParamSpec] = {
     "gain_schedule": ParamSpec(False, ("schedule the gain on the vehicle speed, Kp(v) = E_max / (G(v) tau) "
                                        "(false: one gain from the trips' mean G; the default since issue 11's "
                                        "family tuning, docs/ONLINE_EMS.md)"), None),
+    "governed_gain_schedule": ParamSpec(True, ("schedule the gain on the vehicle speed while the start governor "
+                                               "decides the engine state (a start model, engine_onoff and "
+                                               "start_governor), whatever gain_schedule says (false: gain_schedule "
+                                               "applies; docs/ONLINE_EMS.md, Engine starts)"), None),
     "gain_floor_rel": ParamSpec(0.25, ("lowest G(v) used for the gain, relative to the trips' mean G (caps Kp(v) "
                                        "at 1 / this times the nominal gain)"), (0.01, 1.0)),
     "s_min_rel": ParamSpec(0.7, "lower bound of the adapted s, relative to s0", (0.0, 1.0)),
@@ -470,7 +474,10 @@ class OnlineEms:
         self.ki = self.kp / ti if ti > 0.0 else 0.0
         self._inv_ti = 1.0 / ti if ti > 0.0 else 0.0
         g_floor = float(p["gain_floor_rel"]) * g_nom
-        if bool(p["gain_schedule"]) and len(self.tuning.gain_speeds_mps) >= 2:
+        # under the governor the speed schedule (tuned on NEDC/WLTC with the start model, docs/ONLINE_EMS.md)
+        scheduled = bool(p["gain_schedule"]) or (governed and bool(p["governed_gain_schedule"]))
+        self.gain_scheduled = scheduled
+        if scheduled and len(self.tuning.gain_speeds_mps) >= 2:
             self._kp_v = [float(v) for v in self.tuning.gain_speeds_mps]
             self._kp_y = [e_j / (max(float(g), g_floor) * tau) for g in self.tuning.gain_sensitivity_w]
         else:
