@@ -439,6 +439,35 @@ def test_governor_stop_reserve(vehicle):
     assert g.switch_step(1e6, 0.0, True, 2.0, 1.0, ev_max_nm=1.2 * reserve, reserve_nm=reserve) is False
 
 
+def test_braking_stop_at_a_speed_pure_electric_cannot_hold_waits_for_the_stop_factor(vehicle):
+    """``braking_stop_needs_cruise``: while braking at a speed whose road load pure electric cannot give, the stop
+    waits for the (cruise) stop factor instead of the braking factor; where pure electric holds it, the braking
+    factor. By hand: C = LHV fuel_g + s E_el, braking factor 0.5 C, stop factor 1.0 C, idle advantage 0.3 C/s."""
+    veh = _with_start(vehicle, EngineStart(fuel_g=0.1, electric_energy_j=1000.0, min_on_s=3.0, min_off_s=2.0))
+    s = 2.0
+    for check in (True, False):
+        g = _governor(veh, braking_cruise_check=check)
+        cost = g.start_cost_j(s)
+        road = g.road_load_nm(200.0, 3)
+        loss = 0.3 * cost  # W, over 1 s steps
+        # pure electric cannot hold the speed: 0.3 C, 0.6 C (>= braking factor), 0.9 C, 1.2 C (>= stop factor)
+        g.set_state(True, 10.0)
+        seq = [g.switch_step(loss, 0.0, True, s, 1.0, braking=True, ev_max_nm=0.5 * road, reserve_nm=road)
+               for _ in range(4)]
+        assert seq == ([True, True, True, False] if check else [True, False, False, False]), (check, seq)
+        # pure electric holds it: the braking factor either way
+        g.set_state(True, 10.0)
+        seq = [g.switch_step(loss, 0.0, True, s, 1.0, braking=True, ev_max_nm=2.0 * road, reserve_nm=road)
+               for _ in range(2)]
+        assert seq == [True, False], (check, seq)
+    # the EMS passes its parameter (default true) and the closed loop reserves the road load while braking
+    from hev_ems_ros.core.strategies.adaptive import OnlineEms
+    from hev_ems_ros.core.strategies.start_governor import P_BRAKING_CRUISE
+
+    assert OnlineEms(veh).governor._par[P_BRAKING_CRUISE] == 1.0
+    assert OnlineEms(veh, params={"braking_stop_needs_cruise": False}).governor._par[P_BRAKING_CRUISE] == 0.0
+
+
 def test_governed_step_matches_the_rule_without_start_model(vehicle, nedc):
     """Without a start model the governed kernel is the plain rule (same candidates, Eq. 31), step by step."""
     from hev_ems_ros.core.convex_model import fit_convex_model

@@ -56,8 +56,8 @@ ST_SIZE = 7
 # parameter vector
 (P_START_FACTOR, P_STOP_FACTOR, P_BRAKING_FACTOR, P_STOP_AT_STANDSTILL, P_HEADROOM, P_RESERVE_ACCEL,
  P_START_FUEL_J, P_START_ELECTRIC_J, P_MIN_ON_S, P_MIN_OFF_S, P_HAS_START, P_AMORTISED_START, P_RUN_PRIOR_S,
- P_RUN_WEIGHT) = range(14)
-PAR_SIZE = 14
+ P_RUN_WEIGHT, P_BRAKING_CRUISE) = range(15)
+PAR_SIZE = 15
 # road vector: mass kg, rolling force N (m g c_rr), drag coefficient 0.5 rho A c_d (N s^2/m^2), wheel radius m
 R_MASS, R_ROLL, R_DRAG, R_WHEEL = range(4)
 
@@ -105,7 +105,10 @@ def switch(state, out, par, h_on, h_off, off_ok, cost_j, dt, braking, standstill
         else:
             gain = h_on - h_off
             acc = acc + gain * dt if gain > 0.0 else 0.0
-            factor = par[P_BRAKING_FACTOR] if braking else par[P_STOP_FACTOR]
+            # braking at a speed pure electric cannot hold (the engine is needed again when the braking ends):
+            # the cruise factor
+            cruise_risk = braking and par[P_BRAKING_CRUISE] != 0.0 and ev_max_nm < reserve_nm
+            factor = par[P_BRAKING_FACTOR] if braking and not cruise_risk else par[P_STOP_FACTOR]
             want = not acc >= factor * cost_j
     else:
         if not off_ok:
@@ -164,7 +167,7 @@ def governed_step(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear,
     _, e_hi = rule.machine_torque_window(elec, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w)
     ev_max = k * np.maximum(e_hi, 0.0)
     reserve = 0.0
-    if par[P_HEADROOM] > 0.0 or par[P_RESERVE_ACCEL] > 0.0:
+    if par[P_HEADROOM] > 0.0 or par[P_RESERVE_ACCEL] > 0.0 or (par[P_BRAKING_CRUISE] != 0.0 and t_dem < 0.0):
         reserve = reserve_torque_nm(road, ratios, w, gear, par[P_RESERVE_ACCEL])
     on = switch(state, out, par, h_on, h_off, off_ok, cost, dt, t_dem < 0.0, standstill, ev_max, reserve)
     if on:
@@ -201,13 +204,15 @@ class StartGovernor:
 
     def configure(self, start_factor: float, stop_factor: float, braking_stop_factor: float,
                   stop_at_standstill: bool, stop_headroom: float, stop_reserve_accel_mps2: float,
-                  amortised_start_factor: float, run_prior_s: float, run_weight: float) -> None:
+                  amortised_start_factor: float, run_prior_s: float, run_weight: float,
+                  braking_cruise_check: bool = False) -> None:
         """The switching rule's parameters (the EMS passes its own: ``adaptive.PARAMETERS``, docs/ONLINE_EMS.md)."""
         p = self._par
         p[P_START_FACTOR], p[P_STOP_FACTOR], p[P_BRAKING_FACTOR] = start_factor, stop_factor, braking_stop_factor
         p[P_STOP_AT_STANDSTILL] = 1.0 if stop_at_standstill else 0.0
         p[P_HEADROOM], p[P_RESERVE_ACCEL] = stop_headroom, stop_reserve_accel_mps2
         p[P_AMORTISED_START], p[P_RUN_PRIOR_S], p[P_RUN_WEIGHT] = amortised_start_factor, run_prior_s, run_weight
+        p[P_BRAKING_CRUISE] = 1.0 if braking_cruise_check else 0.0
 
     def reset(self) -> None:
         self._state[:] = 0.0
