@@ -25,7 +25,8 @@ Vehicle-derived tuning (``derive_tuning``), no constants that belong to one vehi
   the same slope over all the steps.
 - Kp(v) = E_max / (max(G(v), floor) tau) (tau = ``time_constant_s``, floor = ``gain_floor_rel`` x
   nominal G): the linearised SoE loop dSoE/dt = -P_batt / E_max then has the time constant tau at
-  every speed, whatever the vehicle (``gain_schedule`` false, the default: one gain, the nominal G's).
+  every speed, whatever the vehicle (``gain_schedule`` false, the default: one gain, the nominal G's;
+  while the start governor decides the engine state the schedule, ``governed_gain_schedule``).
 - R(v) (``regen_table``): the SoE a synthetic 1 m/s^2 stop from speed v regains.
 
 Decision rule (``rule``): ``analytical`` (default) the PMP rule above on the convex model; ``map`` the same

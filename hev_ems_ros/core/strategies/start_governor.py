@@ -12,7 +12,9 @@ causal rule can guarantee (it never pays more than twice what hindsight would fo
   electric cannot meet the demand (H_off infinite) the engine starts at once.
 - engine on, stopping would be better (H_on > H_off; at a standstill or braking H_on - H_off is the
   idle fuel power): accumulate B += (H_on - H_off) dt; stop when B >= ``stop_cost_factor`` x C (a stop
-  commits to a later start; ``braking_stop_cost_factor`` while braking).
+  commits to a later start; ``braking_stop_cost_factor`` while braking, unless pure electric cannot give
+  the road load of the present speed, ``braking_stop_needs_cruise``: the engine is needed again when the
+  braking ends, and the stop factor applies).
 - The accumulator restarts from 0 whenever the other state is the better one again (the evidence is gone).
 - Amortised over the expected run: also start when the present advantage of the engine on times the
   expected length of an on-run reaches ``amortised_start_factor`` x C, (H_off - H_on) T_on >= f C.
