@@ -17,6 +17,8 @@ import numba
 import numpy as np
 
 from ..errors import UserError
+from ..vehicle.map_kernels import interp1 as interp  # np.interp for one float (Curve.scalar's rule)
+from ..vehicle.map_kernels import lerp_axis  # a Grid's y stage (Grid.scalar's rule)
 from ..vehicle.maps import _locate
 from ..vehicle.model import Vehicle
 
@@ -24,19 +26,6 @@ from ..vehicle.model import Vehicle
 def njit(*args, **kw):
     """numba.njit with the on-disk cache (compiled once per machine, loaded afterwards)."""
     return numba.njit(*args, cache=True, **kw)
-
-
-@njit(inline="always")
-def interp(xs, ys, x):
-    """plant/maps.interp_scalar: np.interp for one float, clipped at the ends."""
-    m = xs.size
-    if x <= xs[0]:
-        return ys[0]
-    if x >= xs[m - 1]:
-        return ys[m - 1]
-    i = np.searchsorted(xs, x, side="right") - 1
-    f = (x - xs[i]) / (xs[i + 1] - xs[i])
-    return ys[i] + (ys[i + 1] - ys[i]) * f
 
 
 @njit(inline="always")
@@ -61,18 +50,6 @@ def next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max):
     if lo - 1e-12 <= nxt <= hi + 1e-12:
         nxt = min(max(nxt, lo), hi)
     return nxt
-
-
-@njit(inline="always")
-def lerp_axis(xs, ys, x, extrapolate):
-    """A Grid's second stage along y (``maps._locate``): clipped, or linear beyond the end cells."""
-    m = xs.size
-    if not extrapolate:
-        x = min(max(x, xs[0]), xs[m - 1])
-    i = np.searchsorted(xs, x, side="right") - 1
-    i = min(max(i, 0), m - 2)
-    f = (x - xs[i]) / (xs[i + 1] - xs[i])
-    return ys[i] + (ys[i + 1] - ys[i]) * f
 
 
 @njit(inline="always")

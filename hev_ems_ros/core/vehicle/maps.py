@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import map_kernels
+
 ArrayLike = np.ndarray | float
 
 
@@ -20,20 +22,20 @@ class Curve:
 
     x: np.ndarray
     y: np.ndarray
-    # plain-float copies for the scalar path (set in __post_init__)
-    _xl: list[float] = field(init=False, repr=False, compare=False)
-    _yl: list[float] = field(init=False, repr=False, compare=False)
+    # contiguous float64 copies for the compiled scalar path (set in __post_init__)
+    _xa: np.ndarray = field(init=False, repr=False, compare=False)
+    _ya: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __call__(self, x: ArrayLike) -> np.ndarray:
         return np.interp(x, self.x, self.y)
 
     def scalar(self, x: float) -> float:
-        """The same as ``__call__`` for one float, without numpy overhead (hot sequential loops)."""
-        return interp_scalar(self._xl, self._yl, x)
+        """The same as ``__call__`` for one float (``map_kernels.interp1``, the compiled rule)."""
+        return map_kernels.curve(self._xa, self._ya, float(x))
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_xl", [float(v) for v in self.x])
-        object.__setattr__(self, "_yl", [float(v) for v in self.y])
+        object.__setattr__(self, "_xa", np.ascontiguousarray(self.x, dtype=float))
+        object.__setattr__(self, "_ya", np.ascontiguousarray(self.y, dtype=float))
 
 
 def interp_scalar(xs: list[float], ys: list[float], x: float) -> float:
@@ -73,10 +75,10 @@ class Grid:
     z: np.ndarray  # shape (len(x), len(y))
     y_rule: str = "clip"
     floor: float | None = None
-    # plain-float copies for the scalar path (set in __post_init__)
-    _xl: list[float] = field(init=False, repr=False, compare=False)
-    _yl: list[float] = field(init=False, repr=False, compare=False)
-    _zl: list[list[float]] = field(init=False, repr=False, compare=False)
+    # contiguous float64 copies for the compiled scalar path (set in __post_init__)
+    _xa: np.ndarray = field(init=False, repr=False, compare=False)
+    _ya: np.ndarray = field(init=False, repr=False, compare=False)
+    _za: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __call__(self, x: ArrayLike, y: ArrayLike) -> np.ndarray:
         x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
@@ -91,21 +93,11 @@ class Grid:
         return out
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_xl", [float(v) for v in self.x])
-        object.__setattr__(self, "_yl", [float(v) for v in self.y])
-        object.__setattr__(self, "_zl", [[float(v) for v in row] for row in self.z])
+        object.__setattr__(self, "_xa", np.ascontiguousarray(self.x, dtype=float))
+        object.__setattr__(self, "_ya", np.ascontiguousarray(self.y, dtype=float))
+        object.__setattr__(self, "_za", np.ascontiguousarray(self.z, dtype=float))
 
     def scalar(self, x: float, y: float) -> float:
-        """The same as ``__call__`` for one point, without numpy overhead (hot sequential loops)."""
-        xs, ys, z = self._xl, self._yl, self._zl
-        x = min(max(x, xs[0]), xs[-1])
-        i = min(max(bisect_right(xs, x) - 1, 0), len(xs) - 2)
-        fx = (x - xs[i]) / (xs[i + 1] - xs[i])
-        if self.y_rule != "linear":
-            y = min(max(y, ys[0]), ys[-1])
-        j = min(max(bisect_right(ys, y) - 1, 0), len(ys) - 2)
-        fy = (y - ys[j]) / (ys[j + 1] - ys[j])
-        z0 = z[i][j] + (z[i + 1][j] - z[i][j]) * fx
-        z1 = z[i][j + 1] + (z[i + 1][j + 1] - z[i][j + 1]) * fx
-        out = z0 + (z1 - z0) * fy
-        return out if self.floor is None else max(out, self.floor)
+        """The same as ``__call__`` for one point (``map_kernels.bilinear``, the compiled rule)."""
+        return map_kernels.bilinear(self._xa, self._ya, self._za, float(x), float(y), self.y_rule == "linear",
+                                    -np.inf if self.floor is None else float(self.floor))

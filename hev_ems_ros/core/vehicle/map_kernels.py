@@ -1,0 +1,100 @@
+"""The compiled (numba) interpolation rules of ``maps.Curve`` and ``maps.Grid``: ONE implementation for one point.
+
+``Curve.scalar`` / ``Grid.scalar`` (the plant's scalar path, ``plant.Plant.step_values``) call these, and so do the
+compiled strategies that evaluate the true maps one point at a time (the online EMS's ``rule: map``,
+``strategies/map_rule.py``). They follow the vectorised ``Curve.__call__`` / ``Grid.__call__`` (``maps._locate``)
+operation for operation, so that the scalar and the array paths agree bitwise:
+
+* ``interp1``: ``np.interp`` (clipped to the end values outside the x range);
+* ``lerp_axis``: one axis of a grid, clipped to the axis range or, with ``extrapolate``, linear beyond the end cells;
+* ``grid_row``: the first (x) stage of the bilinear rule at one x: the row z(x, y_j) over the y nodes;
+* ``bilinear``: the whole rule (x clipped, y clipped or linear, the floor; ``-inf``: none).
+
+``cache=True``: compiled once per machine into numba's cache (about a second), loaded afterwards.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency
+    numba = None
+
+
+def njit(*args, **kw):
+    """``numba.njit(cache=True)``; a clear error without numba."""
+    if numba is None:  # pragma: no cover
+        from ..errors import UserError
+
+        raise UserError("the compiled map rules need numba (pip install numba)")
+    return numba.njit(*args, cache=True, **kw)
+
+
+@njit(inline="always")
+def interp1(xs, ys, x):
+    """``np.interp`` for one float (``Curve``): clipped to the end values outside [xs[0], xs[-1]]."""
+    m = xs.size
+    if x <= xs[0]:
+        return ys[0]
+    if x >= xs[m - 1]:
+        return ys[m - 1]
+    i = np.searchsorted(xs, x, side="right") - 1
+    f = (x - xs[i]) / (xs[i + 1] - xs[i])
+    return ys[i] + (ys[i + 1] - ys[i]) * f
+
+
+@njit(inline="always")
+def lerp_axis(xs, ys, x, extrapolate):
+    """ys(x) along one grid axis (``maps._locate``): x clipped to the axis, or linear beyond the end cells."""
+    m = xs.size
+    if not extrapolate:
+        x = min(max(x, xs[0]), xs[m - 1])
+    i = np.searchsorted(xs, x, side="right") - 1
+    i = min(max(i, 0), m - 2)
+    f = (x - xs[i]) / (xs[i + 1] - xs[i])
+    return ys[i] + (ys[i + 1] - ys[i]) * f
+
+
+@njit(inline="always")
+def _cell(xs, x):
+    """(cell index, fraction) of x on axis xs, x clipped to the axis (``maps._locate``, no extrapolation)."""
+    m = xs.size
+    x = min(max(x, xs[0]), xs[m - 1])
+    i = np.searchsorted(xs, x, side="right") - 1
+    i = min(max(i, 0), m - 2)
+    return i, (x - xs[i]) / (xs[i + 1] - xs[i])
+
+
+@njit(inline="always")
+def grid_row_into(xs, z, x, out):
+    """The first stage of the bilinear rule at x (clipped): out[j] = z(x, y_j), as ``Grid.__call__``."""
+    i, fx = _cell(xs, x)
+    for j in range(z.shape[1]):
+        out[j] = z[i, j] + (z[i + 1, j] - z[i, j]) * fx
+
+
+@njit
+def bilinear(xs, ys, z, x, y, y_linear, floor):
+    """``Grid.__call__`` for one point: x clipped, y clipped or (``y_linear``) linear beyond the end cells,
+    the result floored at ``floor`` (-inf: no floor)."""
+    i, fx = _cell(xs, x)
+    m = ys.size
+    if not y_linear:
+        y = min(max(y, ys[0]), ys[m - 1])
+    j = np.searchsorted(ys, y, side="right") - 1
+    j = min(max(j, 0), m - 2)
+    fy = (y - ys[j]) / (ys[j + 1] - ys[j])
+    z0 = z[i, j] + (z[i + 1, j] - z[i, j]) * fx
+    z1 = z[i, j + 1] + (z[i + 1, j + 1] - z[i, j + 1]) * fx
+    out = z0 + (z1 - z0) * fy
+    return max(out, floor)
+
+
+@njit
+def curve(xs, ys, x):
+    """``Curve.__call__`` for one float (the callable form of ``interp1``)."""
+    return interp1(xs, ys, x)
+
+
+__all__ = ["bilinear", "curve", "grid_row_into", "interp1", "lerp_axis", "njit"]
