@@ -471,14 +471,17 @@ def warm_up() -> None:
 
 def map_rule_s0(vehicle: Vehicle) -> float:
     """The charge-sustaining s of the map rule on the synthetic stop-and-go trips (``adaptive.synthetic_trips``,
-    no drive cycle): the offline ``ecms`` bisection on them, as the analytical rule's s0 is its PMP's there.
-    Steps the powertrain cannot drive are left out, as there."""
+    no drive cycle): the offline ``ecms`` bisection on them (the same Hamiltonian over the same candidates), as
+    the analytical rule's s0 is its PMP's there. Start-free (``vehicle.without_start_cost()``), as the analytical
+    rule's s0: the engine state's start cost is the governor's business, not the price of the SoE. Steps the
+    powertrain cannot drive are left out, as there."""
     from ..cycles import compute_demand
     from .adaptive import synthetic_trips
     from .ecms import solve_ecms
 
-    d = compute_demand(synthetic_trips(vehicle), vehicle)
-    return float(solve_ecms(vehicle, d).info["equivalence_factor"])
+    plain = vehicle.without_start_cost()
+    d = compute_demand(synthetic_trips(plain), plain)
+    return float(solve_ecms(plain, d).info["equivalence_factor"])
 
 
 __all__ = ["MapRule", "MapSplit", "map_rule_s0", "map_step"]
