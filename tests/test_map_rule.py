@@ -1,14 +1,102 @@
-"""The EMS decision-rule option ``rule: analytical | map`` (adaptive.py, map_rule.py)."""
+"""The EMS decision-rule option ``rule: analytical | map`` (adaptive.py, map_rule.py): the compiled one-step
+minimiser against the plant's own numpy maps and against the offline ``ecms`` method's candidate table."""
 from __future__ import annotations
+
+from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from hev_ems_ros.core.cycles import compute_demand, load_cycle
 from hev_ems_ros.core.errors import UserError
-from hev_ems_ros.core.plant import Plant
+from hev_ems_ros.core.plant import BATTERY_LIMIT, SOE_LIMIT, Plant, battery_current_a
+from hev_ems_ros.core.strategies import dp
 from hev_ems_ros.core.strategies.adaptive import PARAMETERS, OnlineEms, validate_params
-from hev_ems_ros.core.strategies.map_rule import MapRule
+from hev_ems_ros.core.strategies.ecms import ecms_step
+from hev_ems_ros.core.strategies.map_rule import FOUND, NEAREST, TRACE_MISS, MapRule
+from hev_ems_ros.core.trace_miss import find_trace_miss
+from hev_ems_ros.core.vehicle import load_vehicle
+from hev_ems_ros.core.vehicle.loader import builtin_vehicle_path
+from hev_ems_ros.core.vehicle.maps import Grid
+
+SLOW = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+def _loss_map_vehicle(v):
+    """``v`` with its machine given as a loss map (P_e - P_mech of its eta maps on a grid): the other machine rule."""
+    em = v.machine
+    w = np.linspace(0.0, em.max_speed_radps, 9)
+    t = np.linspace(float(np.min(em.min_torque.y)), float(np.max(em.max_torque.y)), 21)
+    ww, tt = np.meshgrid(w, t, indexing="ij")
+    loss = em.electric_power_w(ww, tt) - ww * tt
+    return replace(v, machine=replace(em, eta_motoring=None, eta_generating=None, loss_map=Grid(w, t, loss)))
+
+
+_VEHICLES: dict[str, object] = {}
+
+
+def _vehicle(name: str):
+    if name not in _VEHICLES:
+        from pathlib import Path
+
+        if name == "default":
+            _VEHICLES[name] = load_vehicle()
+        elif name == "insight":
+            _VEHICLES[name] = load_vehicle(builtin_vehicle_path("insight"))
+        elif name == "small_pack":
+            _VEHICLES[name] = load_vehicle(Path(__file__).parent / "data" / "vehicle_small_pack.yaml")
+        else:
+            _VEHICLES[name] = _loss_map_vehicle(load_vehicle())
+    return _VEHICLES[name]
+
+
+_RULES: dict[tuple, MapRule] = {}
+
+
+def _rule(name: str, **kw) -> MapRule:
+    key = (name, tuple(sorted(kw.items())))
+    if key not in _RULES:
+        _RULES[key] = MapRule(_vehicle(name), **kw)
+    return _RULES[key]
+
+
+def _offline_step(v, w, t, gear, dt, soe, s, onoff, n_torque, n_brake):
+    """The offline ``ecms`` method's choice for one step (``dp.candidate_controls`` + ``ecms.ecms_step``, numpy):
+    (trace-miss step?, (engine_on, T_i, T_e, T_brake, P_batt, fuel g), H)."""
+    one = SimpleNamespace(shaft_speed_radps=np.array([w]), shaft_torque_nm=np.array([t]), gear=np.array([gear]),
+                          dt_s=np.array([dt]), time_s=np.array([0.0]))
+    miss = find_trace_miss(v, one, soe)
+    table = dp.candidate_controls(v, one, onoff, n_torque, n_brake, True, True, miss)
+    fuel, power, cnt = table.compact()
+    bat = v.battery
+    tabs = (np.asarray(x, dtype=float) for x in bat.scalar_tables())
+    lo, hi = bat.soe_limits
+    lhv = v.engine.fuel_lhv_j_per_g
+    args = (*tabs, float(bat.voltage_min_v), float(bat.voltage_max_v), float(lo), float(hi), float(bat.energy_j))
+    arg, p, f, te_x, _ = ecms_step(0, s, soe, fuel, power, cnt, dt, *args, lhv, True, table.extremes.args())
+    c = dp.controls_from_indices(table, np.array([arg], np.int64), cnt, np.array([te_x]), onoff)[0]
+    ocv = float(bat.ocv_v(soe))
+    h = f + s * ocv * float(battery_current_a(bat, soe, p)) * dt / lhv
+    return bool(miss.mask[0]), (bool(c.engine_on[0]), float(c.engine_torque_nm[0]), float(c.motor_torque_nm[0]),
+                                float(c.brake_torque_nm[0]), float(p), float(f)), h
+
+
+def _step_strategy():
+    return st.tuples(st.sampled_from(["default", "insight", "small_pack", "loss_map"]),
+                     st.floats(0.0, 1.05), st.floats(-1.2, 1.3), st.integers(0, 5), st.floats(0.0, 1.0),
+                     st.floats(0.5, 5.0), st.booleans(), st.sampled_from([0.1, 1.0]))
+
+
+def _draw(v, x):
+    """(w, t, gear, soe, s) of a hypothesis draw scaled to vehicle v."""
+    _, fw, ft, gear, fs, s, _, _ = x
+    w = fw * v.engine.max_speed_radps
+    t = ft * float(v.engine.max_torque_nm(min(w, v.engine.max_speed_radps)))
+    lo, hi = v.battery.soe_limits
+    return w, t, gear, lo + fs * (hi - lo), s
 
 
 def test_rule_parameter_is_declared_and_validated():
@@ -18,6 +106,83 @@ def test_rule_parameter_is_declared_and_validated():
     problems = validate_params({"rule": "exact"})
     assert problems and problems[0].startswith("rule: must be one of analytical, map")
     assert validate_params({"rule": 1.0})
+
+
+@SLOW
+@given(_step_strategy())
+def test_the_chosen_split_re_evaluated_by_the_plant_gives_its_fuel_and_battery_power(x):
+    """Fuel and P_batt of the compiled rule's split, re-evaluated by the plant's own numpy maps (Grid.__call__,
+    ElectricMachine.electric_power_w) and by Plant.simulate, match to ~1e-9; a split inside the battery window
+    is applied as commanded (no battery flag), meets the demand and has the H the rule reports."""
+    name, *_, onoff, dt = x
+    v = _vehicle(name)
+    w, t, gear, soe, s = _draw(v, x)
+    r = _rule(name).step(w, t, gear, dt, soe, s, onoff)
+    eng, em = v.engine, v.machine
+    k = em.speed_ratio_to_engine
+    coupled = eng.idle_speed_radps <= w <= eng.max_speed_radps
+    w_eng = w if coupled else eng.idle_speed_radps
+    fuel = float(eng.fuel_rate_gps(np.array([w_eng]), np.array([r.engine_torque_nm]))[0]) * dt if r.engine_on else 0.0
+    p_batt = float(em.electric_power_w(np.array([k * w]), np.array([r.motor_torque_nm]))[0]) + v.accessory_power_w
+    assert r.fuel_g == pytest.approx(fuel, rel=1e-9, abs=1e-12)
+    if np.isfinite(r.hamiltonian_g):  # (else the nearest candidate, P_batt clipped to the window)
+        assert r.battery_power_w == pytest.approx(p_batt, rel=1e-9, abs=1e-9)
+    one = SimpleNamespace(shaft_speed_radps=np.array([w]), shaft_torque_nm=np.array([t]), gear=np.array([gear]),
+                          dt_s=np.array([dt]))
+    from hev_ems_ros.core.plant import Controls
+
+    out = Plant(v).simulate(one, Controls.from_arrays([r.engine_on], [r.engine_torque_nm], [r.motor_torque_nm],
+                                                      [r.brake_torque_nm]), soe, engine_was_on=True)
+    if not np.isfinite(r.hamiltonian_g):  # no candidate inside the battery window: the plant saturates the nearest
+        assert r.status in (NEAREST, TRACE_MISS)
+        return
+    assert not out.flags[0] & (BATTERY_LIMIT | SOE_LIMIT)
+    assert bool(out.demand_met[0]) == (r.status == FOUND)  # a trace-miss step cannot be met
+    assert float(out.fuel_rate_gps[0]) * dt == pytest.approx(r.fuel_g, rel=1e-9, abs=1e-12)
+    assert float(out.battery_power_w[0]) == pytest.approx(r.battery_power_w, rel=1e-9, abs=1e-9)
+    h = r.fuel_g + s * float(v.battery.ocv_v(soe)) * float(out.battery_current_a[0]) * dt / eng.fuel_lhv_j_per_g
+    assert r.hamiltonian_g == pytest.approx(h, rel=1e-9, abs=1e-12)
+    if r.status == FOUND:
+        assert r.engine_torque_nm + k * r.motor_torque_nm + r.brake_torque_nm == pytest.approx(
+            t, abs=1e-6 * max(1, abs(t))) or (not out.engine_coupled[0] and t >= 0.0 and r.engine_on)
+
+
+@SLOW
+@given(_step_strategy())
+def test_same_candidates_as_the_offline_ecms_table_same_choice(x):
+    """Without the refinement and with ecms's grid (101 / 21 points) the compiled rule's candidate set is the
+    offline method's (dp.candidate_controls + the battery-limited extremes), so it picks the same split (the
+    extremes' torque to the inversion's tolerance). Trace-miss steps by the best-SoE capability
+    (find_trace_miss) are left out: there the offline rule knows the cycle's reachable SoE, one step does not."""
+    name, *_, onoff, dt = x
+    v = _vehicle(name)
+    w, t, gear, soe, s = _draw(v, x)
+    miss, ref, h_ref = _offline_step(v, w, t, gear, dt, soe, s, onoff, 101, 21)
+    if miss:
+        return
+    r = _rule(name, n_torque=101, n_brake=21, refine=False).step(w, t, gear, dt, soe, s, onoff)
+    assert r.status != TRACE_MISS
+    assert r.engine_on == ref[0]
+    got = (r.engine_torque_nm, r.motor_torque_nm, r.brake_torque_nm, r.battery_power_w, r.fuel_g)
+    for a, b in zip(got, ref[1:], strict=True):
+        assert a == pytest.approx(b, rel=1e-6, abs=1e-6)
+    if np.isfinite(r.hamiltonian_g):
+        assert r.hamiltonian_g == pytest.approx(h_ref, rel=1e-9, abs=1e-9)
+
+
+@SLOW
+@given(_step_strategy())
+def test_the_online_rule_is_never_worse_than_the_offline_table(x):
+    """The online default (41 uniform points + the golden-section refinement) finds an H no higher than the
+    offline method's 101-point table, within 1e-6 relative."""
+    name, *_, onoff, dt = x
+    v = _vehicle(name)
+    w, t, gear, soe, s = _draw(v, x)
+    miss, ref, h_ref = _offline_step(v, w, t, gear, dt, soe, s, onoff, 101, 21)
+    r = _rule(name).step(w, t, gear, dt, soe, s, onoff)
+    if miss or not np.isfinite(r.hamiltonian_g):
+        return
+    assert r.hamiltonian_g <= h_ref + 1e-6 * abs(h_ref) + 1e-12
 
 
 def test_map_rule_minimises_the_true_hamiltonian_and_balances(vehicle):

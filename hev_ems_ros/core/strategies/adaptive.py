@@ -30,8 +30,9 @@ Vehicle-derived tuning (``derive_tuning``), no constants that belong to one vehi
 - R(v) (``regen_table``): the SoE a synthetic 1 m/s^2 stop from speed v regains.
 
 Decision rule (``rule``): ``analytical`` (default) the PMP rule above on the convex model; ``map`` the same
-Hamiltonian minimised on the true maps (``map_rule.py``: one step of the ``ecms`` method), with its own
-s0 (``map_rule_s0``) and the same loop.
+Hamiltonian minimised on the true maps (``map_rule.py``: one step of the ``ecms`` method, compiled), with its
+own s0 (``map_rule_s0``) and sensitivity G (``map_rule_sensitivity_w``, the loop gain E_max / (G tau)) and the
+same loop.
 
 Demand guard (``plant_window.demand_guard``, both rules): an engine-on traction split whose TRUE battery
 power (machine map, accessories, and the cranking power when this step is a start) is beyond the plant's
@@ -457,10 +458,11 @@ class OnlineEms:
         p = merged
         self.rule_name = str(p["rule"])
         if self.rule_name == "map" and getattr(self, "map_rule", None) is None:
-            from .map_rule import MapRule, map_rule_s0
+            from .map_rule import MapRule, map_rule_s0, map_rule_sensitivity_w
 
             self.map_rule = MapRule(self.vehicle)
             self.map_s0 = map_rule_s0(self.vehicle)
+            self.map_sensitivity_w = map_rule_sensitivity_w(self.vehicle, self.map_rule, self.map_s0)
         derived_s0 = self.map_s0 if self.rule_name == "map" else self.tuning.s0
         self.s0 = float(p["s0"]) or derived_s0
         self.s_min = float(p["s_min_rel"]) * self.s0
@@ -474,6 +476,10 @@ class OnlineEms:
                     else p["time_constant_s"])
         self.time_constant_s = tau
         e_j, g_nom = self.tuning.energy_j, self.tuning.sensitivity_w
+        g_rule = 1.0  # rule map: its own G (map_rule_sensitivity_w), the schedule's nodes scaled alike
+        if self.rule_name == "map":
+            g_rule = self.map_sensitivity_w / g_nom
+            g_nom = self.map_sensitivity_w
         self.kp = e_j / (g_nom * tau)  # nominal gain (the trips' mean G)
         ti = float(p["integral_time_s"])
         self.ki = self.kp / ti if ti > 0.0 else 0.0
@@ -484,7 +490,7 @@ class OnlineEms:
         self.gain_scheduled = scheduled
         if scheduled and len(self.tuning.gain_speeds_mps) >= 2:
             self._kp_v = [float(v) for v in self.tuning.gain_speeds_mps]
-            self._kp_y = [e_j / (max(float(g), g_floor) * tau) for g in self.tuning.gain_sensitivity_w]
+            self._kp_y = [e_j / (max(float(g) * g_rule, g_floor) * tau) for g in self.tuning.gain_sensitivity_w]
         else:
             self._kp_v, self._kp_y = [0.0, 1.0], [self.kp, self.kp]
         self.band = float(p["guard_band_soe"])

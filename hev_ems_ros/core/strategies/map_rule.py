@@ -484,4 +484,31 @@ def map_rule_s0(vehicle: Vehicle) -> float:
     return float(solve_ecms(plain, d).info["equivalence_factor"])
 
 
-__all__ = ["MapRule", "MapSplit", "map_rule_s0", "map_step"]
+def map_rule_sensitivity_w(vehicle: Vehicle, rule: MapRule, s0: float) -> float:
+    """G = -dP_batt/ds of THIS rule (W per unit s) on the synthetic trips, as ``adaptive.derive_tuning`` derives the
+    analytical rule's: the least-squares slope of the trips' mean battery power over s in s0 (1 +/- 20 %), every
+    step decided at the middle of the SoE window (no SoE propagation), trace-miss steps left out; floored at 1 %
+    of the charge power there per unit s. The adaptive loop's gain is E_max / (G tau): with the analytical rule's
+    G the map rule's loop would be 20-30 % slower than designed (its P_batt reacts less to s: measured 0.78 x on
+    the default vehicle, 0.70 x on the Insight)."""
+    from ..cycles import compute_demand
+    from .adaptive import SENSITIVITY_POINTS, SENSITIVITY_SPAN, synthetic_trips
+
+    plain = vehicle.without_start_cost()
+    d = compute_demand(synthetic_trips(plain), plain)
+    lo, hi = plain.battery.soe_limits
+    soe = 0.5 * (lo + hi)
+    s_grid = float(s0) * np.linspace(1.0 - SENSITIVITY_SPAN, 1.0 + SENSITIVITY_SPAN, SENSITIVITY_POINTS)
+    w, t, gear, dt = (d.shaft_speed_radps.tolist(), d.shaft_torque_nm.tolist(), d.gear.tolist(), d.dt_s.tolist())
+    mean_p = []
+    for s in s_grid:
+        ps = [rule.step(w[k], t[k], int(gear[k]), dt[k], soe, float(s)) for k in range(len(w))]
+        mean_p.append(float(np.mean([r.battery_power_w for r in ps if r.status != TRACE_MISS])))
+    x = s_grid - s_grid.mean()
+    p = np.asarray(mean_p)
+    g = float(-(x @ (p - p.mean())) / (x @ x))
+    p_floor = 0.01 * abs(float(plain.battery.power_limits_w(soe)[0]))
+    return max(g, p_floor, 1.0)
+
+
+__all__ = ["MapRule", "MapSplit", "map_rule_s0", "map_rule_sensitivity_w", "map_step"]
