@@ -31,8 +31,9 @@ Vehicle-derived tuning (``derive_tuning``), no constants that belong to one vehi
 
 Decision rule (``rule``): ``analytical`` (default) the PMP rule above on the convex model; ``map`` the same
 Hamiltonian minimised on the true maps (``map_rule.py``: one step of the ``ecms`` method, compiled), with its
-own s0 (``map_rule_s0``) and sensitivity G (``map_rule_sensitivity_w``, the loop gain E_max / (G tau)) and the
-same loop.
+own sensitivity G (``map_rule_sensitivity_w``, the loop gain E_max / (G tau)) and the same loop; its s0 is the
+analytical rule's where the start governor decides the engine state, else its own (``map_rule_s0``;
+``OnlineEms._map_tuning``).
 
 Demand guard (``plant_window.demand_guard``, both rules): an engine-on traction split whose TRUE battery
 power (machine map, accessories, and the cranking power when this step is a start) is beyond the plant's
@@ -457,12 +458,8 @@ class OnlineEms:
         self.params = merged
         p = merged
         self.rule_name = str(p["rule"])
-        if self.rule_name == "map" and getattr(self, "map_rule", None) is None:
-            from .map_rule import MapRule, map_rule_s0, map_rule_sensitivity_w
-
-            self.map_rule = MapRule(self.vehicle)
-            self.map_s0 = map_rule_s0(self.vehicle)
-            self.map_sensitivity_w = map_rule_sensitivity_w(self.vehicle, self.map_rule, self.map_s0)
+        if self.rule_name == "map":
+            self._map_tuning(self.governor is not None and bool(p["engine_onoff"]) and bool(p["start_governor"]))
         derived_s0 = self.map_s0 if self.rule_name == "map" else self.tuning.s0
         self.s0 = float(p["s0"]) or derived_s0
         self.s_min = float(p["s_min_rel"]) * self.s0
@@ -509,6 +506,23 @@ class OnlineEms:
             self.integral = min(max(self.integral, -span), span)
             if p["soe_target"] != 0.0:
                 self.soe_target = float(p["soe_target"])
+
+    def _map_tuning(self, governed: bool) -> None:
+        """``rule: map``: its rule (``map_rule.MapRule``), s0 and loop sensitivity G (``map_s0``,
+        ``map_sensitivity_w``). With the start governor the ENGINE STATE is the governor's (the analytical rule's
+        H_on / H_off), so s0 is the analytical rule's (``tuning.s0``): the map rule's own charge-sustaining s on
+        the trips (``map_rule_s0``, where it decides the engine state itself) is 10-25 % lower and, fed to the
+        governor, leaves the engine off too long (training set: final SoE 0.34-0.45 on five of 24 runs).
+        G is the map rule's own at that s0 (``map_rule_sensitivity_w``)."""
+        from .map_rule import MapRule, map_rule_s0, map_rule_sensitivity_w
+
+        if getattr(self, "map_rule", None) is None:
+            self.map_rule = MapRule(self.vehicle)
+            self._map_cache: dict[bool, tuple[float, float]] = {}
+        if governed not in self._map_cache:
+            s0 = self.tuning.s0 if governed else map_rule_s0(self.vehicle)
+            self._map_cache[governed] = (s0, map_rule_sensitivity_w(self.vehicle, self.map_rule, s0))
+        self.map_s0, self.map_sensitivity_w = self._map_cache[governed]
 
     def reset(self, soe0: float) -> None:
         """Start a run: clear the integral, take the target from ``soe_target`` or ``soe0``."""
