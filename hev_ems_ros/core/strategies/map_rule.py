@@ -41,7 +41,6 @@ once); tests/test_map_rule.py pins this kernel to it step by step.
 """
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -54,7 +53,7 @@ from .ecms import DEFAULT_N_BRAKE, _chem
 DEFAULT_N_TORQUE = 41  # uniform hybrid points; with the refinement H is within 1e-6 of ecms's 101 points (tests)
 GOLDEN_ITERATIONS = 24  # golden-section steps of the refinement (the bracket shrinks to 0.618^24 ~ 1e-5 of it)
 INVERT_TOL_NM = 1e-12  # the extremes' machine torque: relative bracket width, or ...
-INVERT_TOL_W = 1e-6  # ... P_batt this close to the battery's limit (on the feasible side), as battery_kernels._ext_invert
+INVERT_TOL_W = 1e-6  # ... P_batt this close to the battery's limit (on the feasible side), as bk._ext_invert
 INVERT_MAX = 100
 GOLDEN = 0.6180339887498949
 

@@ -14,20 +14,12 @@ operation for operation, so that the scalar and the array paths agree bitwise:
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
-
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is a dependency
-    numba = None
 
 
 def njit(*args, **kw):
-    """``numba.njit(cache=True)``; a clear error without numba."""
-    if numba is None:  # pragma: no cover
-        from ..errors import UserError
-
-        raise UserError("the compiled map rules need numba (pip install numba)")
+    """``numba.njit`` with the on-disk cache (compiled once per machine, loaded afterwards)."""
     return numba.njit(*args, cache=True, **kw)
 
 
