@@ -6,7 +6,9 @@ Run: ``cd /work/main && PYTHONPATH=. .venv/bin/python bench/bench_adaptive.py [-
 Each cycle is run ``--repeat`` times in closed loop on the plant (``online_eval.simulate_online``); only
 the ``decide`` calls are timed (perf_counter around each), garbage collector left on, as in the node.
 The load average is printed: on a shared machine other
-processes inflate the tail (p99, max), not the median.
+processes inflate the tail (p99, max), not the median. ``--per-step-min``: the percentiles of each step's
+FASTEST decision over the repeats (the closed loop is deterministic, so step k is the same decision every
+repeat): an estimate of the code's own cost that the other processes on a loaded machine inflate much less.
 """
 from __future__ import annotations
 
@@ -36,6 +38,8 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--mode", default="adaptive", choices=("adaptive", "fixed"))
     ap.add_argument("--rule", default="analytical", choices=("analytical", "map"), help="the EMS's decision rule")
+    ap.add_argument("--per-step-min", action="store_true",
+                    help="percentiles of each step's fastest decision over the repeats (load-robust)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     vehicles = [load_vehicle()] + ([load_vehicle(INSIGHT)] if INSIGHT.is_file() else [])
@@ -45,9 +49,10 @@ def main() -> int:
         for cycle in args.cycles.split(","):
             demand = compute_demand(load_cycle(cycle), vehicle)
             simulate_online(vehicle, demand, ems)  # warm-up
-            times = np.concatenate([simulate_online(vehicle, demand, ems)[2].decide_s for _ in range(args.repeat)])
-            us = times * 1e6
-            rows.append({"vehicle": vehicle.name, "cycle": cycle, "mode": args.mode,
+            runs = np.stack([simulate_online(vehicle, demand, ems)[2].decide_s for _ in range(args.repeat)])
+            us = (runs.min(axis=0) if args.per_step_min else runs.ravel()) * 1e6
+            rows.append({"vehicle": vehicle.name, "cycle": cycle, "mode": args.mode, "rule": args.rule,
+                         "per_step_min": bool(args.per_step_min),
                          "decisions": int(us.size),
                          "p50_us": float(np.percentile(us, 50)), "p90_us": float(np.percentile(us, 90)),
                          "p99_us": float(np.percentile(us, 99)), "max_us": float(us.max())})
@@ -55,7 +60,8 @@ def main() -> int:
     if args.json:
         print(json.dumps({"load_avg_1min": load, "cpus": os.cpu_count(), "rows": rows}, indent=1))
         return 0
-    print(f"OnlineEms.decide, {args.repeat} closed-loop runs per cycle; "
+    what = "each step's fastest of" if args.per_step_min else "all decisions of"
+    print(f"OnlineEms.decide (rule {args.rule}), {what} {args.repeat} closed-loop runs per cycle; "
           f"load average {load:.2f} on {os.cpu_count()} CPUs")
     print(f"{'vehicle':20s} {'cycle':14s} {'n':>6s} {'p50 us':>7s} {'p90 us':>7s} {'p99 us':>7s} {'max us':>8s}")
     for r in rows:
