@@ -513,16 +513,17 @@ class OnlineEms:
         H_on / H_off), so s0 is the analytical rule's (``tuning.s0``): the map rule's own charge-sustaining s on
         the trips (``map_rule_s0``, where it decides the engine state itself) is 10-25 % lower and, fed to the
         governor, leaves the engine off too long (training set: final SoE 0.34-0.45 on five of 24 runs).
-        G is the map rule's own at that s0 (``map_rule_sensitivity_w``)."""
+        G is the map rule's own (``map_rule_sensitivity_w``) around its own trips s0, where its battery power
+        still answers to s (around the analytical s0 it sits at the charge limit on some small NiMH packs:
+        G 0.06-0.15 x the analytical rule's, a 7-16 x gain, measured +1 % fuel there)."""
         from .map_rule import MapRule, map_rule_s0, map_rule_sensitivity_w
 
         if getattr(self, "map_rule", None) is None:
             self.map_rule = MapRule(self.vehicle)
-            self._map_cache: dict[bool, tuple[float, float]] = {}
-        if governed not in self._map_cache:
-            s0 = self.tuning.s0 if governed else map_rule_s0(self.vehicle)
-            self._map_cache[governed] = (s0, map_rule_sensitivity_w(self.vehicle, self.map_rule, s0))
-        self.map_s0, self.map_sensitivity_w = self._map_cache[governed]
+            s_own = map_rule_s0(self.vehicle)
+            self._map_own = (s_own, map_rule_sensitivity_w(self.vehicle, self.map_rule, s_own))
+        s_own, self.map_sensitivity_w = self._map_own
+        self.map_s0 = self.tuning.s0 if governed else s_own
 
     def reset(self, soe0: float) -> None:
         """Start a run: clear the integral, take the target from ``soe_target`` or ``soe0``."""
