@@ -30,12 +30,17 @@ machine at their torque limits (a trace-miss step) gets the trace-miss rule (eng
 at its limit, or at the battery's); a step where no candidate fits the battery window gets the candidate nearest
 to it (P_batt clipped), as ``ecms.ecms_step`` does.
 
-The equivalence factor comes from the same adaptive loop as the analytical rule (``adaptive.OnlineEms``); its
-nominal s0 is this rule's own charge-sustaining s on the synthetic trips (``map_rule_s0``: the H prices OCV i,
-not P_batt, so the analytical rule's s0 would leave the SoE drifting).
+The equivalence factor comes from the same adaptive loop as the analytical rule (``adaptive.OnlineEms``, its
+``_map_tuning``): the loop's sensitivity G is this rule's own (``map_rule_sensitivity_w``, around its own
+charge-sustaining s on the synthetic trips, ``map_rule_s0``); the nominal s0 is ``map_rule_s0`` where this
+rule decides the engine state itself, and the analytical rule's where the start governor (the analytical
+rule's H_on / H_off) decides it (docs/ONLINE_EMS.md, "The decision rule").
 
-Cost: a few microseconds per decision (bench/bench_adaptive.py ``--rule map``; the analytical rule's decision,
-which supplies the limits and, with a start model, the engine state, runs first). The offline ``ecms`` method
+Cost: the kernel 4-5 us at the median, 6.5 us p99 on NEDC's steps (``MapRule.decide``); a whole EMS decision
+with it p50 ~19 us, p90 31-34 us, p99 38-44 us (bench/bench_adaptive.py ``--rule map --per-step-min``, docs/
+ONLINE_EMS.md "Decision time"), about 12 us above the analytical rule on engine-on traction steps (whose
+decision, supplying the limits and, with a start model, the engine state, runs first). The numpy one-step
+table it replaces took milliseconds. The offline ``ecms`` method
 keeps its own vectorised candidate table (``dp.candidate_controls`` + ``ecms.ecms_step``, the whole cycle at
 once); tests/test_map_rule.py pins this kernel to it step by step.
 """
