@@ -434,7 +434,7 @@ class MapRule:
         self._data, self._idx, self._sc = _pack(vehicle, self.n_torque, self.n_brake)
         width = int(max(self._idx[F_Y, 1], self._idx[PM_Y, 1], self._idx[PG_Y, 1]))
         self._rows = np.zeros((3, width))
-        warm_up()
+        warm_up(self)
 
     def step(self, w: float, t_dem: float, gear: int, dt_s: float, soe: float, s: float,
              engine_onoff: bool = True) -> MapSplit:
@@ -454,23 +454,13 @@ class MapRule:
         return bool(on), ti, te, tb, p
 
 
-_COMPILED = False
-
-
-def warm_up() -> None:
-    """Compile (or load from numba's cache) ``map_step`` for the argument types ``MapRule`` passes."""
-    global _COMPILED
-    if _COMPILED:
-        return
-    from ..vehicle import load_vehicle
-
-    v = load_vehicle()
-    data, idx, sc = _pack(v, 3, 2)
-    rows = np.zeros((3, int(idx[:, 1].max())))
+def warm_up(rule: MapRule) -> None:
+    """Compile (or load from numba's cache) ``map_step`` for the argument types ``MapRule`` passes (every
+    branch: traction and braking, engine on/off allowed or not), so that no decision pays for it."""
     for t in (50.0, -50.0):
         for flag in (True, False):
-            map_step(150.0, t, 1, 1.0, 0.5, 2.5, flag, flag, flag, data, idx, sc, rows)
-    _COMPILED = True
+            map_step(150.0, t, 1, 1.0, 0.5, 2.5, flag, rule.losses, rule.refine, rule._data, rule._idx, rule._sc,
+                     rule._rows)
 
 
 def map_rule_s0(vehicle: Vehicle) -> float:
