@@ -40,7 +40,9 @@ Cost: the kernel 4-5 us at the median, 6.5 us p99 on NEDC's steps (``MapRule.dec
 with it p50 ~19 us, p90 31-34 us, p99 38-44 us (bench/bench_adaptive.py ``--rule map --per-step-min``, docs/
 ONLINE_EMS.md "Decision time"), about 12 us above the analytical rule on engine-on traction steps (whose
 decision, supplying the limits and, with a start model, the engine state, runs first). The numpy one-step
-table it replaces took milliseconds. The offline ``ecms`` method
+table it replaces took milliseconds. Compiled on first use (``cache=True``): 30-70 s once per machine (measured
+on the loaded 2-CPU machine), 1.7 s to load afterwards; switching a running EMS to ``rule: map`` also derives its
+s0 and G (``map_rule_s0``, ``map_rule_sensitivity_w``: 1-3 s). The offline ``ecms`` method
 keeps its own vectorised candidate table (``dp.candidate_controls`` + ``ecms.ecms_step``, the whole cycle at
 once); tests/test_map_rule.py pins this kernel to it step by step.
 """
