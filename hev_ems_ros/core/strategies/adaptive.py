@@ -511,7 +511,7 @@ class OnlineEms:
         """``rule: map``: its rule (``map_rule.MapRule``), s0 and loop sensitivity G (``map_s0``,
         ``map_sensitivity_w``). With the start governor the ENGINE STATE is the governor's (the analytical rule's
         H_on / H_off), so s0 is the analytical rule's (``tuning.s0``): the map rule's own charge-sustaining s on
-        the trips (``map_rule_s0``, where it decides the engine state itself) is 10-25 % lower and, fed to the
+        the trips (``map_rule_s0``, where it decides the engine state itself) is 2-25 % lower and, fed to the
         governor, leaves the engine off too long (training set: final SoE 0.34-0.45 on five of 24 runs).
         G is the map rule's own (``map_rule_sensitivity_w``) around its own trips s0, where its battery power
         still answers to s (around the analytical s0 it sits at the charge limit on some small NiMH packs:

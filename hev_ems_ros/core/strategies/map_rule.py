@@ -485,8 +485,8 @@ def map_rule_sensitivity_w(vehicle: Vehicle, rule: MapRule, s0: float) -> float:
     analytical rule's: the least-squares slope of the trips' mean battery power over s in s0 (1 +/- 20 %), every
     step decided at the middle of the SoE window (no SoE propagation), trace-miss steps left out; floored at 1 %
     of the charge power there per unit s. The adaptive loop's gain is E_max / (G tau): with the analytical rule's
-    G the map rule's loop would be 20-30 % slower than designed (its P_batt reacts less to s: measured 0.78 x on
-    the default vehicle, 0.70 x on the Insight)."""
+    G the map rule's loop would be slower than designed (its P_batt reacts less to s: 0.84 x on the default
+    vehicle, 0.73 x on the Insight, 0.34-0.85 x on the family's training draws)."""
     from ..cycles import compute_demand
     from .adaptive import SENSITIVITY_POINTS, SENSITIVITY_SPAN, synthetic_trips
 
