@@ -1,14 +1,16 @@
-"""The compiled one-point map rules (vehicle/map_kernels.py) behind Grid.scalar / Curve.scalar: bitwise the
-vectorised Grid.__call__ / Curve.__call__ (clip, linear extrapolation in y, floors), on the bundled vehicles' maps."""
+"""The compiled one-point map rules (vehicle/map_kernels.py) behind Grid.scalar / Curve.scalar: Grid.scalar bitwise
+the vectorised Grid.__call__ (clip, linear extrapolation in y, floors), Curve.scalar bitwise the previous scalar
+rule (maps.interp_scalar) and np.interp to rounding, on the bundled vehicles' maps."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hev_ems_ros.core.vehicle import load_vehicle
 from hev_ems_ros.core.vehicle.loader import builtin_vehicle_path
-from hev_ems_ros.core.vehicle.maps import Curve, Grid
+from hev_ems_ros.core.vehicle.maps import Curve, Grid, interp_scalar
 
 _V = [load_vehicle(), load_vehicle(builtin_vehicle_path("insight"))]
 
@@ -43,11 +45,14 @@ def test_grid_scalar_is_bitwise_the_vectorised_rule(i, fx, fy):
 
 @settings(max_examples=300, deadline=None)
 @given(st.integers(0, 100), st.floats(-0.3, 1.3))
-def test_curve_scalar_is_bitwise_np_interp(i, fx):
+def test_curve_scalar_is_bitwise_the_scalar_rule_and_np_interp_to_rounding(i, fx):
+    """Bitwise the plant's previous scalar rule (``maps.interp_scalar``, y0 + (y1 - y0) f); np.interp (Curve.__call__)
+    computes the same line as slope (x - x0) + y0, which can differ in the last bit."""
     curves = _curves()
     c = curves[i % len(curves)]
     x = float(c.x[0] + fx * (c.x[-1] - c.x[0]))
-    assert c.scalar(x) == float(c(x))
+    assert c.scalar(x) == interp_scalar([float(v) for v in c.x], [float(v) for v in c.y], x)
+    assert c.scalar(x) == pytest.approx(float(c(x)), rel=1e-14, abs=1e-12)
 
 
 def test_nodes_and_ends_exactly():

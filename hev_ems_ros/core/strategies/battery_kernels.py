@@ -17,7 +17,7 @@ import numba
 import numpy as np
 
 from ..errors import UserError
-from ..vehicle.map_kernels import interp1 as interp  # noqa: F401 (bk.interp) np.interp for one float (Curve.scalar's rule)
+from ..vehicle.map_kernels import interp1 as interp  # noqa: F401 (bk.interp) maps.interp_scalar compiled (Curve.scalar)
 from ..vehicle.map_kernels import lerp_axis  # a Grid's y stage (Grid.scalar's rule)
 from ..vehicle.maps import _locate
 from ..vehicle.model import Vehicle

@@ -2,10 +2,12 @@
 
 ``Curve.scalar`` / ``Grid.scalar`` (the plant's scalar path, ``plant.Plant.step_values``) call these, and so do the
 compiled strategies that evaluate the true maps one point at a time (the online EMS's ``rule: map``,
-``strategies/map_rule.py``). They follow the vectorised ``Curve.__call__`` / ``Grid.__call__`` (``maps._locate``)
-operation for operation, so that the scalar and the array paths agree bitwise:
+``strategies/map_rule.py``, and ``strategies/battery_kernels.py``). The grid rules follow the vectorised
+``Grid.__call__`` (``maps._locate``) operation for operation, so that the scalar and the array paths agree
+bitwise; the 1-D rule is ``maps.interp_scalar``'s (y0 + (y1 - y0) f, bitwise), which is np.interp's line to
+rounding (np.interp evaluates slope (x - x0) + y0: the last bit can differ):
 
-* ``interp1``: ``np.interp`` (clipped to the end values outside the x range);
+* ``interp1``: 1-D, clipped to the end values outside the x range (``Curve``, the battery tables);
 * ``lerp_axis``: one axis of a grid, clipped to the axis range or, with ``extrapolate``, linear beyond the end cells;
 * ``grid_row``: the first (x) stage of the bilinear rule at one x: the row z(x, y_j) over the y nodes;
 * ``bilinear``: the whole rule (x clipped, y clipped or linear, the floor; ``-inf``: none).
@@ -25,7 +27,8 @@ def njit(*args, **kw):
 
 @njit(inline="always")
 def interp1(xs, ys, x):
-    """``np.interp`` for one float (``Curve``): clipped to the end values outside [xs[0], xs[-1]]."""
+    """``maps.interp_scalar`` for one float (``Curve``, np.interp to rounding): clipped to the end values outside
+    [xs[0], xs[-1]]."""
     m = xs.size
     if x <= xs[0]:
         return ys[0]

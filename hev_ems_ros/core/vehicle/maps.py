@@ -30,7 +30,7 @@ class Curve:
         return np.interp(x, self.x, self.y)
 
     def scalar(self, x: float) -> float:
-        """The same as ``__call__`` for one float (``map_kernels.interp1``, the compiled rule)."""
+        """``__call__`` for one float, to rounding (``map_kernels.interp1``, the compiled ``interp_scalar``)."""
         return map_kernels.curve(self._xa, self._ya, float(x))
 
     def __post_init__(self) -> None:
