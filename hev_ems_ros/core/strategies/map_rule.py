@@ -37,8 +37,8 @@ rule decides the engine state itself, and the analytical rule's where the start 
 rule's H_on / H_off) decides it (docs/ONLINE_EMS.md, "The decision rule").
 
 Cost: the kernel 4-5 us at the median, 6.5 us p99 on NEDC's steps (``MapRule.decide``); a whole EMS decision
-with it p50 ~19 us, p90 31-34 us, p99 38-44 us (bench/bench_adaptive.py ``--rule map --per-step-min``, docs/
-ONLINE_EMS.md "Decision time"), about 12 us above the analytical rule on engine-on traction steps (whose
+with it p50 ~18 us, p90 29-32 us, p99 42-47 us (bench/bench_adaptive.py ``--rule map`` at load 2.4, docs/
+ONLINE_EMS.md "Decision time"), 10-12 us above the analytical rule on engine-on traction steps (whose
 decision, supplying the limits and, with a start model, the engine state, runs first). The numpy one-step
 table it replaces took milliseconds. Compiled on first use (``cache=True``): 30-70 s once per machine (measured
 on the loaded 2-CPU machine), 1.7 s to load afterwards; switching a running EMS to ``rule: map`` also derives its
