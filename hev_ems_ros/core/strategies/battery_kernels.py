@@ -6,26 +6,23 @@
 * The battery-limited candidates (``BatteryExtremes``, ``battery_extremes``, ``limited_candidates``): per step the
   controls at which the battery's own power limits bind at a given SoE, as the plant would saturate
   (docs: ``dp.py``'s module docstring, "Battery-limited extremes").
-* ``njit``: numba's ``njit`` with the on-disk cache.
+* ``njit``: numba's ``njit`` with the on-disk cache (``vehicle.map_kernels.njit``).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from ..errors import UserError
 from ..vehicle.map_kernels import interp1 as interp  # noqa: F401 (bk.interp) maps.interp_scalar compiled (Curve.scalar)
-from ..vehicle.map_kernels import lerp_axis  # a Grid's y stage (Grid.scalar's rule)
+from ..vehicle.map_kernels import (
+    lerp_axis,  # a Grid's y stage (Grid.scalar's rule)
+    njit,  # numba.njit with the on-disk cache
+)
 from ..vehicle.maps import _locate
 from ..vehicle.model import Vehicle
-
-
-def njit(*args, **kw):
-    """numba.njit with the on-disk cache (compiled once per machine, loaded afterwards)."""
-    return numba.njit(*args, cache=True, **kw)
 
 
 @njit(inline="always")

@@ -33,6 +33,7 @@ import math
 import time
 from dataclasses import replace
 
+import numba
 import numpy as np
 
 from ..errors import InfeasibleError, UserError
@@ -40,7 +41,7 @@ from ..plant import Controls
 from ..trace_miss import find_trace_miss
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
-from .battery_kernels import ext_power, interp, limited_candidates, next_soe, njit, no_extremes, numba, power_bounds
+from .battery_kernels import ext_power, interp, limited_candidates, next_soe, njit, no_extremes, power_bounds
 from .dp import (
     FINAL_SOE_RULE,
     SOE_EPS,

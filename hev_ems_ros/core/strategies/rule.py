@@ -26,6 +26,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from ..vehicle.map_kernels import interp1 as interp_curve  # maps.interp_scalar (Curve.scalar), compiled
+
 NEWTON_STEPS = 6  # projected Newton steps of the battery-loss variant
 
 # columns of a prepared step (``prepare_step``)
@@ -367,19 +369,6 @@ def interp_nodes(xs, ys, x):
         return ys[n - 1]
     i = np.searchsorted(xs, x, side="right") - 1
     return (ys[i + 1] - ys[i]) / (xs[i + 1] - xs[i]) * (x - xs[i]) + ys[i]
-
-
-@_njit
-def interp_curve(xs, ys, x):
-    """``maps.interp_scalar`` (``Curve.scalar``) for one float: its formula y_i + (y_i+1 - y_i) f, clipped."""
-    n = xs.size
-    if x <= xs[0]:
-        return ys[0]
-    if x >= xs[n - 1]:
-        return ys[n - 1]
-    i = np.searchsorted(xs, x, side="right") - 1
-    f = (x - xs[i]) / (xs[i + 1] - xs[i])
-    return ys[i] + (ys[i + 1] - ys[i]) * f
 
 
 @_njit
