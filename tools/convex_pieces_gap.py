@@ -4,8 +4,8 @@
         [--fits quadratic,two_branch,max3,max4] [--always-on] [--json]
 
 For every vehicle: the convex model with each fit (one name for fuel and electric, or FUEL/ELECTRIC;
-"quadratic" is K = 1, the paper's, "two_branch" K = 2, the default, "maxK" K pieces, convex_model.py /
-piecewise_fit.py; "per_speed" the candidate fit with the least decision regret on the true maps at each
+"quadratic" is K = 1, the paper's, "two_branch" K = 2, the default, "two_branch_offset" the two-branch fuel fit
+with the offset electric fit (P_e(0) = 0 below the pieces), "maxK" K pieces, convex_model.py / piecewise_fit.py; "per_speed" the candidate fit with the least decision regret on the true maps at each
 speed node, decision_fit.py)
 and its fit errors (``fit_report``: max relative error, RMS in W, nodes and midpoints); for every cycle
 the DP (engine on/off unless ``--always-on``, default grid) once, then the PMP of each model scored on the
@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hev_ems_ros.core.convex_model import ALL_FITS, fit_convex_model, fit_report  # noqa: E402
+from hev_ems_ros.core.convex_model import ALL_FITS, fit_convex_model, fit_pair, fit_report  # noqa: E402
 from hev_ems_ros.core.cycles import bundled_cycle_names, compute_demand, load_cycle  # noqa: E402
 from hev_ems_ros.core.decision_fit import per_speed_model  # noqa: E402
 from hev_ems_ros.core.errors import UserError  # noqa: E402
@@ -49,8 +49,9 @@ def fit_errors(vehicle, fits) -> dict[str, dict]:
         fuel, _, elec = fit.partition("/")
         if fit == PER_SPEED:
             model = per_speed_model(vehicle)[0]
-        else:
-            model = fit_convex_model(vehicle, fuel_fit=fuel, electric_fit=elec or fuel)
+        else:  # one name: ``fit_pair`` (an electric-only fit such as two_branch_offset goes with two_branch fuel)
+            fuel, elec = (fuel, elec) if elec else fit_pair(fuel)
+            model = fit_convex_model(vehicle, fuel_fit=fuel, electric_fit=elec)
         fit_s = time.perf_counter() - t0
         rep = fit_report(model, vehicle)
         out[fit] = {"model": model, "fit_s": fit_s, "pieces": [int(model.fuel_pieces.shape[0]),
@@ -77,7 +78,8 @@ def gaps(vehicle, cycle: str, models: dict[str, dict], engine_onoff: bool) -> di
         sc = evaluate(vehicle, demand, res.controls, 0.5, s_ref)[0]
         row["pmp"][fit] = {"gap_pct": 100.0 * (sc.fuel_corrected_g - dp_score.fuel_corrected_g)
                            / dp_score.fuel_corrected_g, "fuel_corrected_g": sc.fuel_corrected_g,
-                           "soe_final": sc.soe_final, "unmet_steps": sc.unmet_steps, "cpu_s": res.cpu_s}
+                           "soe_final": sc.soe_final, "unmet_steps": sc.unmet_steps, "cpu_s": res.cpu_s,
+                           "fuel_g": sc.fuel_g}
     return row
 
 

@@ -1,10 +1,12 @@
-"""``hev-ems fit [--vehicle NAME|YAML] [--fit quadratic|two_branch] [--soe-ref 0.5] [--json] [--plot PNG]``.
+"""``hev-ems fit [--vehicle NAME|YAML] [--fit quadratic|two_branch|two_branch_offset] [--soe-ref 0.5] [--json] [--plot PNG]``.
 
 The convex model the strategies use, and its errors against the vehicle's maps, next to the errors of the
 paper's single quadratics (Eq. 25-26), the reference. With ``--fit two_branch`` (the default) the model is,
 per shaft speed, the max of two convex quadratics: for the fuel power two pieces q1 (low torque) and q2
 (high torque) that cross at the torque(s) printed; for the electric power a generating and a motoring
-branch through the origin (the kink of the machine's P_e at T_e = 0).
+branch through the origin (the kink of the machine's P_e at T_e = 0). ``--fit two_branch_offset`` (measured,
+not the default): two-branch fuel, and electric branches that share an offset c0 = b0 >= 0 for T_e != 0 with
+P_e(0) = 0 exactly (machine idle).
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ from hev_ems_ros.core.convex_model import (
     DEFAULT_FUEL_FIT,
     FITS,
     ConvexModel,
+    fit_pair,
     FitReport,
     fit_convex_model,
     fit_report,
@@ -40,6 +43,9 @@ FIT_DESCRIPTIONS = {
     ("electric", "quadratic"): "one quadratic per speed, P_e = b0 + b1 T_e + b2 T_e^2 (the paper's Eq. 26)",
     ("electric", "two_branch"): "max of a generating and a motoring quadratic through the origin per speed, "
                                 "P_e = max(q_gen, q_mot), q = c1 T_e + c2 T_e^2",
+    ("electric", "two_branch_offset"): "max of a generating and a motoring quadratic with one shared offset per "
+                                       "speed for T_e != 0, P_e = max(q_gen, q_mot), q = c0 + c1 T_e + c2 T_e^2 "
+                                       "(c0 >= 0), and P_e = 0 at T_e = 0 exactly (machine idle)",
 }
 
 
@@ -58,7 +64,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"{VEHICLE_SPEC_HELP} (default: default)")
     p.add_argument("--fit", choices=FITS, default=None,
                    help="model of both fuel and electric power: two_branch (max of two convex quadratics per "
-                   "speed) or quadratic (the paper's single quadratic); default: the model's default "
+                   "speed), quadratic (the paper's single quadratic) or two_branch_offset (two_branch fuel; electric "
+                   "branches with a shared offset and P_e(0) = 0, measured, not the default); default: the model's default "
                    f"(fuel {DEFAULT_FUEL_FIT}, electric {DEFAULT_ELECTRIC_FIT})")
     p.add_argument("--soe-ref", type=float, default=0.5, metavar="SOE",
                    help="state of energy at which OCV, R and the current limits are frozen (default 0.5)")
@@ -156,18 +163,25 @@ def format_table(model: ConvexModel, report: FitReport, paper: FitReport | None 
                    f"{ep[0, i, 0]:.1f}", f"{ep[0, i, 1]:.2f}", f"{ep[0, i, 2]:.4f}", _fmt_pct(e_err[i])]
                   for j, i in enumerate(idx)]
     else:
-        e_head = ["speed rpm", "T_min Nm", "T_max Nm", "gen c1 W/Nm", "gen c2 W/Nm2", "mot c1 W/Nm", "mot c2 W/Nm2",
-                  "model err %"]
-        e_rows = [[rpm[j], f"{model.machine_torque_min_nm[i]:.1f}", f"{model.machine_torque_max_nm[i]:.1f}",
-                   f"{ep[0, i, 1]:.2f}", f"{ep[0, i, 2]:.4f}", f"{ep[1, i, 1]:.2f}", f"{ep[1, i, 2]:.4f}",
-                   _fmt_pct(e_err[i])] for j, i in enumerate(idx)]
+        offset = model.electric_zero_at_idle
+        e_head = (["speed rpm", "T_min Nm", "T_max Nm"] + (["c0 W"] if offset else [])
+                  + ["gen c1 W/Nm", "gen c2 W/Nm2", "mot c1 W/Nm", "mot c2 W/Nm2", "model err %"])
+        e_rows = [[rpm[j], f"{model.machine_torque_min_nm[i]:.1f}", f"{model.machine_torque_max_nm[i]:.1f}"]
+                  + ([f"{ep[0, i, 0]:.1f}"] if offset else [])
+                  + [f"{ep[0, i, 1]:.2f}", f"{ep[0, i, 2]:.4f}", f"{ep[1, i, 1]:.2f}", f"{ep[1, i, 2]:.4f}",
+                     _fmt_pct(e_err[i])] for j, i in enumerate(idx)]
     if show_paper and paper is not None:
         pe = _node_errors(paper, "elec_max_rel_err")
         e_head = e_head + ["paper quadratic err %"]
         e_rows = [r + [_fmt_pct(pe[i])] for r, i in zip(e_rows, idx)]
     branch_note = ("\n  gen: generating branch (T_e <= 0), mot: motoring branch (T_e >= 0), both with c0 = 0 "
                    "(kink at T_e = 0)" if ep.shape[0] == 2 else "")
+    if model.electric_zero_at_idle:
+        branch_note = ("\n  gen: generating branch (T_e < 0), mot: motoring branch (T_e > 0), both with the offset c0 "
+                       "(they meet at T_e = 0 at c0); the model's P_e(0) = 0 exactly (machine idle)")
     coefs = "c1 [W/(N m)], c2 [W/(N m)^2]" if ep.shape[0] == 2 else "b0 [W], b1 [W/(N m)], b2 [W/(N m)^2]"
+    if model.electric_zero_at_idle:
+        coefs = "c0 [W], c1 [W/(N m)], c2 [W/(N m)^2]"
     out.append(f"electric power ({model.electric_fit}): {FIT_DESCRIPTIONS[('electric', model.electric_fit)]}\n"
                f"  T_e machine torque [N m] (machine speed = {model.speed_ratio_to_engine:g} x shaft speed), "
                f"T_min..T_max its limits; {coefs}{branch_note}\n"
@@ -313,7 +327,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.soe_ref <= 1.0:
         raise UserError(f"--soe-ref must be in [0, 1], got {args.soe_ref}")
     vehicle = load_vehicle(args.vehicle)
-    fits = {} if args.fit is None else {"fuel_fit": args.fit, "electric_fit": args.fit}
+    fits = {} if args.fit is None else dict(zip(("fuel_fit", "electric_fit"), fit_pair(args.fit)))
     model = fit_convex_model(vehicle, soe_ref=args.soe_ref, **fits)
     report = fit_report(model, vehicle)
     paper = report if model.single_quadratic else fit_report(paper_quadratic_model(model), vehicle)

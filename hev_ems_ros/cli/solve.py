@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+from hev_ems_ros.core.convex_model import FITS
 from hev_ems_ros.core.errors import UserError
 from hev_ems_ros.core.offline import METHODS, export, solve_offline
 
@@ -26,9 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dp-soe-points", type=int, default=None, help="DP SoE grid size (default: the DP's own)")
     p.add_argument("--grid", default=None, metavar="N,N,...",
                    help="DP grid-convergence study over these SoE grid sizes, e.g. 500,1000,2000,4000")
-    p.add_argument("--fit", choices=("two_branch", "quadratic"), default=None,
-                   help="convex model of PMP and cvx: two_branch (default, max of two quadratics) or quadratic "
-                   "(the paper's Eq. 25-26)")
+    p.add_argument("--fit", choices=FITS, default=None,
+                   help="convex model of PMP and cvx: two_branch (default, max of two quadratics), quadratic "
+                   "(the paper's Eq. 25-26) or two_branch_offset (two_branch fuel; electric branches with a shared "
+                   "offset and P_e(0) = 0 exactly, T_e = 0 a candidate of its own; measured, not the default)")
     p.add_argument("--battery-losses", action="store_true",
                    help="PMP minimises the Hamiltonian with the battery losses included (a few Newton steps per "
                    "step) instead of the paper's lossless closed form; s_ref stays the lossless factor")
@@ -131,9 +133,10 @@ def run(args: argparse.Namespace) -> int:
     dp_options = {"n_soe": args.dp_soe_points} if args.dp_soe_points else None
     model = None
     if args.fit:
-        from hev_ems_ros.core.convex_model import fit_convex_model
+        from hev_ems_ros.core.convex_model import fit_convex_model, fit_pair
 
-        model = fit_convex_model(vehicle, fuel_fit=args.fit, electric_fit=args.fit)
+        fuel_fit, electric_fit = fit_pair(args.fit)
+        model = fit_convex_model(vehicle, fuel_fit=fuel_fit, electric_fit=electric_fit)
     result = solve_offline(vehicle, demand, methods, engine_onoff=not args.no_engine_onoff, soe0=args.soe0,
                            dp_options=dp_options, model=model, progress=None if not args.json else False,
                            pmp_battery_losses=args.battery_losses)

@@ -34,6 +34,13 @@ it stays convex and the convex program stays a convex program (one cone per piec
   at T_e = 0 (slope w / eta motoring, w eta generating); the
   single quadratic runs through it with slope ~w and a spurious b0 > 0, so small motoring looks cheap
   and small generating lucrative. ``"quadratic"``: the paper's single quadratic (Eq. 26).
+- ``electric_fit="two_branch_offset"`` (measured, not the default: docs/CONVEX_MODEL_GAP.md "offset"):
+  the same two branches with a SHARED offset b0(w) >= 0, q = b0 + c1 T_e + c2 T_e^2 (c2 >= 0, order
+  enforced as above: with one b0 the pieces still meet at T_e = 0, at P = b0), fitted by least squares
+  on the samples with T_e != 0, and P_e(0) = 0 EXACTLY (machine idle: no current), a discrete point
+  below the pieces (``ConvexModel.electric_zero_at_idle``). Machines with constant losses (efficiency
+  falling at small torque) have P_e(0+) > 0 on both sides, which curves through the origin cannot follow.
+  The strategies treat T_e = 0 as an extra candidate (rule.py), as they treat engine off.
 - ``fuel_fit="two_branch"``: max of two quadratics with a split torque chosen per node
   (least squares of the max over the whole range; the single quadratic when that is better). Maps
   with a full-load enrichment knee (the Insight: linear to ~70 % load, then steep) are far from one
@@ -152,9 +159,16 @@ class ConvexModel:
         """Fitted fuel mass rate, g/s (P_fuel / H_f)."""
         return self.fuel_power_w(speed_radps, engine_torque_nm) / self.fuel_lhv_j_per_g
 
+    @property
+    def electric_zero_at_idle(self) -> bool:
+        """True when the electric model is 0 at T_e = 0 exactly, below its pieces there (an offset fit)."""
+        return self.electric_fit in OFFSET_FITS
+
     def electric_power_w(self, speed_radps: np.ndarray | float, machine_torque_nm: np.ndarray | float) -> np.ndarray:
-        """Modelled P_e(T_e, w) at SHAFT speed w, machine torque T_e, W: the max of the electric pieces."""
-        return max_of_pieces(self.electric_pieces_at(speed_radps), np.asarray(machine_torque_nm, dtype=float))
+        """Modelled P_e(T_e, w) at SHAFT speed w, machine torque T_e, W: the max of the electric pieces
+        (0 at T_e = 0 exactly with an offset fit, ``electric_zero_at_idle``)."""
+        return electric_power_of_pieces(self.electric_pieces_at(speed_radps), np.asarray(machine_torque_nm, dtype=float),
+                                        self.electric_zero_at_idle)
 
     def to_dict(self) -> dict:
         out = {k: _jsonable(getattr(self, k)) for k in self.__dataclass_fields__}
@@ -207,6 +221,13 @@ def max_of_pieces(coefs: np.ndarray, torque_nm: np.ndarray) -> np.ndarray:
     for p in range(1, c.shape[0]):
         out = np.maximum(out, c[p, 0] + torque_nm * (c[p, 1] + c[p, 2] * torque_nm))
     return out
+
+
+def electric_power_of_pieces(coefs: np.ndarray, torque_nm: np.ndarray, zero_at_idle: bool) -> np.ndarray:
+    """The model's P_e: ``max_of_pieces``, and 0 at T_e == 0 exactly when ``zero_at_idle`` (offset fits; the
+    one numpy spelling of ``rule.electric_power_at``). Without it the max of the pieces unchanged."""
+    p = max_of_pieces(coefs, torque_nm)
+    return np.where(np.asarray(torque_nm) == 0.0, 0.0, p) if zero_at_idle else p
 
 
 def _jsonable(value):
@@ -271,6 +292,51 @@ def fit_quadratic_origin_nonneg(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         c[ok] = c_ok
     s = np.where(ok, scale[:, 0], 1.0)
     return np.stack([np.zeros(x.shape[0]), c[:, 0] / s, c[:, 1] / s**2], axis=1) + 0.0
+
+
+def fit_offset_branches(t_gen: np.ndarray, p_gen: np.ndarray, t_mot: np.ndarray, p_mot: np.ndarray) -> np.ndarray:
+    """Per row, q_gen = b0 + g1 T + g2 T^2 on [T_min, 0) and q_mot = b0 + m1 T + m2 T^2 on (0, T_max], one b0;
+    (2, n, 3) pieces (generating, motoring).
+
+    Least squares over the samples with T != 0 of both branches (``t_gen`` ascending to 0, ``t_mot`` from 0,
+    as ``_branch_samples`` gives them) with b0 >= 0, g2 >= 0, m2 >= 0: every one of the 8 sets of these
+    constraints held active (at 0) is solved unconstrained on the rest, and the feasible solution with the
+    least squared error wins. That is the exact optimum: the optimum is the unconstrained fit on its own free
+    set, and it is feasible. Then the order of the pieces is enforced as for the through-origin branches
+    (``_uncross`` on the samples less b0: with a shared b0, q_mot - q_gen = T D(T) as there). Torques scaled
+    per row (T / max|T|). Rows without samples off T = 0 give zeros."""
+    t_gen, p_gen, t_mot, p_mot = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (t_gen, p_gen, t_mot, p_mot))
+    n = t_gen.shape[0]
+    tg, pg = t_gen[:, :-1], p_gen[:, :-1]  # without the T = 0 sample (last of the generating side)
+    tm, pm = t_mot[:, 1:], p_mot[:, 1:]  # (first of the motoring side)
+    scale = np.maximum(np.max(np.abs(tg), axis=1), np.max(np.abs(tm), axis=1))
+    ok = scale > 0.0
+    scale = np.where(ok, scale, 1.0)
+    ug, um = tg / scale[:, None], tm / scale[:, None]
+    zg, zm = np.zeros_like(ug), np.zeros_like(um)
+    # columns: b0, g1, g2, m1, m2 over the rows of both branches
+    basis = np.concatenate([np.stack([np.ones_like(ug), ug, ug * ug, zg, zg], axis=-1),
+                            np.stack([np.ones_like(um), zm, zm, um, um * um], axis=-1)], axis=1)
+    y = np.concatenate([pg, pm], axis=1)
+    best = np.zeros((n, 5))
+    best_err = np.full(n, np.inf)
+    nonneg = (0, 2, 4)  # b0, g2, m2
+    for mask in range(8):
+        fixed = [nonneg[b] for b in range(3) if mask >> b & 1]
+        free = [c for c in range(5) if c not in fixed]
+        c = np.zeros((n, 5))
+        c[:, free] = _lstsq_batched(basis[:, :, free], y)
+        feasible = np.all(c[:, list(nonneg)] >= 0.0, axis=1)
+        err = np.sum((np.einsum("nmk,nk->nm", basis, c) - y) ** 2, axis=1)
+        better = feasible & (err < best_err)
+        best[better], best_err[better] = c[better], err[better]
+    best[~ok] = 0.0
+    b0 = best[:, 0]
+    gen = np.stack([np.zeros(n), best[:, 1] / scale, best[:, 2] / scale**2], axis=1)
+    mot = np.stack([np.zeros(n), best[:, 3] / scale, best[:, 4] / scale**2], axis=1)
+    gen, mot = _uncross(gen, mot, t_gen, p_gen - b0[:, None], t_mot, p_mot - b0[:, None])
+    gen[:, 0], mot[:, 0] = b0, b0
+    return np.stack([gen, mot]) + 0.0
 
 
 def _uncross(gen: np.ndarray, mot: np.ndarray, t_gen: np.ndarray, p_gen: np.ndarray, t_mot: np.ndarray,
@@ -393,15 +459,26 @@ def _machine_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[n
     return torques, power
 
 
-FITS = ("quadratic", "two_branch")  # the fits of the commands (``hev-ems fit/solve --fit``)
+FITS = ("quadratic", "two_branch", "two_branch_offset")  # the fits of the commands (``hev-ems fit/solve --fit``)
+# electric-only fits: with one of them as a command's ``--fit`` the fuel fit is the two-branch one (``fit_pair``)
+OFFSET_FITS = ("two_branch_offset",)
 # "maxK": max of K convex quadratics by least squares (piecewise_fit.py); electric: K pieces in all, the two
 # next to T_e = 0 through the origin. Measured, not adopted (docs/CONVEX_MODEL_GAP.md, "K pieces";
 # tools/convex_pieces_gap.py); ``fit_convex_model`` takes them, the commands do not.
 K_PIECE_FITS = ("max3", "max4")
 ALL_FITS = FITS + K_PIECE_FITS
-PIECES_OF_FIT = {"quadratic": 1, "two_branch": 2, "max3": 3, "max4": 4}
+FUEL_FITS = tuple(f for f in ALL_FITS if f not in OFFSET_FITS)
+PIECES_OF_FIT = {"quadratic": 1, "two_branch": 2, "two_branch_offset": 2, "max3": 3, "max4": 4}
 DEFAULT_FUEL_FIT = "two_branch"  # better than the paper's "quadratic" on every case measured: docs/CONVEX_MODEL_GAP.md
 DEFAULT_ELECTRIC_FIT = "two_branch"
+
+
+def fit_pair(fit: str) -> tuple[str, str]:
+    """(fuel_fit, electric_fit) of one fit name as the commands take it (``--fit``): the name for both, except an
+    electric-only fit (``OFFSET_FITS``), which goes with the two-branch fuel fit."""
+    if fit not in ALL_FITS:
+        raise UserError(f"fit must be one of {', '.join(ALL_FITS)}, got {fit!r}")
+    return ("two_branch", fit) if fit in OFFSET_FITS else (fit, fit)
 
 
 def _branch_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[np.ndarray, ...]:
@@ -427,9 +504,9 @@ def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100
         raise UserError(f"soe_ref must be a number in [0, 1], got {soe_ref!r}")
     if int(n_speeds) < 2 or int(n_torques) < 3:
         raise UserError(f"need n_speeds >= 2 and n_torques >= 3, got {n_speeds} and {n_torques}")
-    for name, value in (("fuel_fit", fuel_fit), ("electric_fit", electric_fit)):
-        if value not in ALL_FITS:
-            raise UserError(f"{name} must be one of {', '.join(ALL_FITS)}, got {value!r}")
+    for name, value, allowed in (("fuel_fit", fuel_fit, FUEL_FITS), ("electric_fit", electric_fit, ALL_FITS)):
+        if value not in allowed:
+            raise UserError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
     w = speed_grid(vehicle, int(n_speeds))
     _, t_eng, p_fuel = _engine_samples(vehicle, w, int(n_torques))
     t_mach, p_elec = _machine_samples(vehicle, w, int(n_torques))
@@ -446,6 +523,8 @@ def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100
         gen, mot = _uncross(fit_quadratic_origin_nonneg(t_gen, p_gen), fit_quadratic_origin_nonneg(t_mot, p_mot),
                             t_gen, p_gen, t_mot, p_mot)
         electric_pieces = np.stack([gen, mot])
+    elif electric_fit == "two_branch_offset":
+        electric_pieces = fit_offset_branches(*_branch_samples(vehicle, w, int(n_torques)))
     elif electric_fit == "quadratic":
         electric_pieces = b[None]
     else:
@@ -564,7 +643,8 @@ def model_or_fit(vehicle: Vehicle, model: ConvexModel | None) -> tuple[ConvexMod
     return model, time.perf_counter() - t0
 
 
-__all__ = ["ALL_FITS", "COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "FITS", "K_PIECE_FITS",
-           "ConvexModel", "FitReport", "model_or_fit", "fit_convex_model", "fit_max_of_k_quadratics",
+__all__ = ["ALL_FITS", "COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "FITS", "FUEL_FITS",
+           "K_PIECE_FITS", "OFFSET_FITS", "ConvexModel", "FitReport", "model_or_fit", "electric_power_of_pieces",
+           "fit_convex_model", "fit_max_of_k_quadratics", "fit_offset_branches", "fit_pair",
            "fit_max_of_two_quadratics", "fit_quadratic_nonneg", "fit_quadratic_origin_nonneg", "fit_report",
            "max_of_pieces", "paper_quadratic_model", "piece_crossings_nm", "speed_grid", "RPM"]

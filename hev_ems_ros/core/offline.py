@@ -183,7 +183,9 @@ def solve_offline(vehicle: Vehicle, demand, methods: tuple[str, ...] = METHODS, 
     that PMP). ``s_ref`` stays the plain lossless PMP on/off factor: the same correction as without it.
 
     A method that raises a UserError (infeasible, solver trouble) is reported in ``errors``; the others
-    stand. cvx with on/off takes the PMP's on/off sequence, or the ECMS's when the PMP failed (noted).
+    stand. cvx with on/off takes the PMP's on/off sequence, or the ECMS's when the PMP failed (noted). With an
+    offset electric fit (``ConvexModel.electric_zero_at_idle``) cvx also takes the PMP's machine-idle steps
+    (engine on, T_e = 0: ``solve_convex(machine_idle=)``), on/off or engine always on.
     """
     from .strategies.pmp import solve_pmp
 
@@ -234,9 +236,13 @@ def solve_offline(vehicle: Vehicle, demand, methods: tuple[str, ...] = METHODS, 
                 on = source.controls.engine_on
                 if source is ecms:
                     out.notes.append("cvx: the engine on/off sequence is the ECMS's (the PMP failed)")
+        idle = None  # offset electric fit: the PMP's machine-idle steps (engine on, T_e = 0) fixed as well
+        if model.electric_zero_at_idle and pmp is not None:
+            c = pmp.controls
+            idle = np.asarray(c.engine_on, bool) & (np.asarray(c.motor_torque_nm) == 0.0)
         if "cvx" not in out.errors:
             cvx = attempt("cvx", lambda: solve_convex(vehicle, demand, soe0=soe0, engine_on=on, model=model,
-                                                      plant_soe_target=match_plant_soe))
+                                                      plant_soe_target=match_plant_soe, machine_idle=idle))
             if cvx is not None:
                 strategies["cvx"] = cvx
     if "dp" in methods:

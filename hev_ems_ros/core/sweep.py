@@ -38,7 +38,7 @@ from .errors import UserError
 
 ONLINE = "online"
 OPTIONS = {"soe0": float, "engine_onoff": bool, "dp_soe_points": int, "fit": str, "duration_s": float}
-FITS = ("two_branch", "quadratic")
+FITS = ("two_branch", "quadratic", "two_branch_offset")  # convex_model.FITS; two_branch_offset: fit_pair
 ALLOWED_FAILURES = 0  # LocalCluster: no scheduler-side retry; run_sweep retries a killed case alone
 FIRST_COLUMNS = ("case_id", "vehicle", "cycle", "method", "params", "status", "error", "attempts")
 FIGURES = ("fuel_g", "fuel_l_per_100km", "fuel_corrected_g", "fuel_corrected_l_per_100km", "gap_to_dp_pct",
@@ -194,7 +194,7 @@ def run_case(case: Case) -> dict[str, Any]:
 def _solve(case: Case) -> dict[str, Any]:
     import numpy as np
 
-    from .convex_model import fit_convex_model
+    from .convex_model import fit_convex_model, fit_pair
     from .cycles import compute_demand
     from .offline import solve_offline
 
@@ -203,7 +203,8 @@ def _solve(case: Case) -> dict[str, Any]:
     cycle = case_cycle(case.cycle, p.get("duration_s"))
     demand = compute_demand(cycle, vehicle)
     fit = p.get("fit", "two_branch")
-    model = fit_convex_model(vehicle, fuel_fit=fit, electric_fit=fit)
+    fuel_fit, electric_fit = fit_pair(fit)
+    model = fit_convex_model(vehicle, fuel_fit=fuel_fit, electric_fit=electric_fit)
     soe0 = float(p.get("soe0", 0.5))
     onoff = bool(p.get("engine_onoff", True))
     base = {"vehicle_name": vehicle.name, "distance_km": demand.distance_m / 1000.0}

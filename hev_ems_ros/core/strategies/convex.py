@@ -23,6 +23,12 @@ the engine speed (w, or w_idle when slipping), electric ones at the shaft speed 
 convention); where the machine cannot give torque (w_e = 0, or above its max speed) T_e = 0 and
 P_e >= 0 (the plant's P_e(T = 0) = 0).
 
+Offset electric fits (``ConvexModel.electric_zero_at_idle``, e.g. ``two_branch_offset``): the model's P_e is
+its pieces for T_e != 0 and 0 at T_e = 0 exactly (machine idle), not convex as a whole. As with the engine
+state, that discrete choice is fixed beforehand: ``machine_idle`` (one bool per step; ``offline`` passes the
+steps where the PMP chose T_e = 0 with the engine on) fixes T_e = 0 and P_e >= 0 there (the pieces dropped,
+as where the machine cannot act), and the offset pieces hold everywhere else. The program stays convex.
+
 Variables T_i, T_e, P_e, i, SoE (the paper's X plus P_e); P_batt = P_e + P_aux and the friction
 brake T_b are affine expressions of them. Scaling (Clarabel reports numerical trouble in raw SI):
 torques in 100 N m, current in 100 A, power in 10 kW, SoE in percent, objective in MJ of fuel.
@@ -131,8 +137,12 @@ def _start_power(data: StepData) -> np.ndarray | float:
     return 0.0 if data.start_power_w is None else data.start_power_w
 
 
-def step_data(vehicle: Vehicle, demand: Demand, engine_on: np.ndarray, model: ConvexModel) -> StepData:
-    """Classify every step (engine drives or not, limits) and evaluate the fitted coefficients."""
+def step_data(vehicle: Vehicle, demand: Demand, engine_on: np.ndarray, model: ConvexModel,
+              machine_idle: np.ndarray | None = None) -> StepData:
+    """Classify every step (engine drives or not, limits) and evaluate the fitted coefficients.
+
+    ``machine_idle`` (optional, one bool per step): T_e = 0 and P_e = 0 fixed there (an offset model's machine
+    idle, module docstring): the machine's torque bounds are 0 and its pieces 0, as where it cannot act."""
     eng, mach = vehicle.engine, vehicle.machine
     w = np.asarray(demand.shaft_speed_radps, dtype=float)
     gear = np.asarray(demand.gear)
@@ -153,6 +163,8 @@ def step_data(vehicle: Vehicle, demand: Demand, engine_on: np.ndarray, model: Co
     k_em = float(mach.speed_ratio_to_engine)
     w_e = k_em * w
     active = (w_e > 0.0) & (w_e <= mach.max_speed_radps)
+    if machine_idle is not None:
+        active = active & ~np.asarray(machine_idle, dtype=bool)
     te_min = np.where(active, np.minimum(mach.min_torque_nm(w_e), 0.0), 0.0)
     te_max = np.where(active, np.maximum(mach.max_torque_nm(w_e), 0.0), 0.0)
     _, _, _, b0, b1, b2 = model.coefficients(w)
@@ -283,6 +295,15 @@ def check_feasibility(data: StepData, model: ConvexModel, soe0: float, soe_targe
             f"SoE target {soe_target:g} unreachable: at least {x_lo:.4f} at the end of the cycle even at the "
             f"discharge current limit ({i_hi:.1f} A)")
     return {"soe_final_reachable": [float(x_lo), float(x_hi)]}
+
+
+def _validate_idle(machine_idle, n: int) -> np.ndarray | None:
+    if machine_idle is None:
+        return None
+    idle = np.asarray(machine_idle)
+    if idle.shape != (n,):
+        raise UserError(f"machine_idle must have one entry per step ({n}), got shape {idle.shape}")
+    return idle.astype(bool)
 
 
 def _validate(vehicle: Vehicle, demand: Demand, soe0, engine_on, soe_target) -> tuple[np.ndarray, float, float]:
@@ -519,8 +540,12 @@ def _plant_soe(vehicle: Vehicle, demand: Demand, run: _Pass, soe0: float) -> np.
 def solve_convex(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_on=None, model: ConvexModel | None = None,
                  soe_target: float | None = None, brake_reward: float = BRAKE_REWARD,
                  solver_options: dict | None = None, respect_plant_battery: bool = True,
-                 plant_soe_target: bool = False, plant_soe_max_solves: int = 2) -> StrategyResult:
+                 plant_soe_target: bool = False, plant_soe_max_solves: int = 2,
+                 machine_idle: np.ndarray | None = None) -> StrategyResult:
     """Solve Eq. 29 for the given on/off (None: engine always on, the paper's case 1). Method "cvx".
+
+    ``machine_idle`` (optional, one bool per step): T_e = 0, P_e = 0 fixed on those steps (offset models,
+    module docstring; ``offline`` passes the PMP's engine-on T_e = 0 steps). ``info["machine_idle_steps"]``.
 
     ``engine_on``: one bool per step (e.g. PMP's ``controls.engine_on``). ``soe_target`` defaults to
     ``soe0``. ``solver_options`` go to Clarabel (e.g. ``{"max_iter": 50}``).
@@ -559,7 +584,7 @@ def solve_convex(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_on=
 
         def solve(model_target: float) -> StrategyResult:
             return solve_convex(vehicle, demand, soe0, engine_on, model, model_target, brake_reward, solver_options,
-                                respect_plant_battery)
+                                respect_plant_battery, machine_idle=machine_idle)
 
         res = match_plant_final_soe(solve, solve(target), vehicle, demand, float(soe0), target, plant_soe_max_solves)
         res.info["fit_s"] = fit_s
@@ -568,7 +593,8 @@ def solve_convex(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_on=
     target = soe0 if soe_target is None else soe_target
     on, soe0, target = _validate(vehicle, demand, soe0, engine_on, target)
     soe_limits = tuple(float(v) for v in vehicle.battery.soe_limits)
-    data, cut = clip_to_frozen_limits(step_data(vehicle, demand, on, model), model)
+    idle = _validate_idle(machine_idle, on.size)
+    data, cut = clip_to_frozen_limits(step_data(vehicle, demand, on, model, idle), model)
     run = _solve_pass(data, model, soe0, target, soe_limits, brake_reward, solver_options)
     passes = [run]
     window, n_first, n_tight, violated = "frozen", 0, 0, np.zeros(data.dt_s.shape, bool)
@@ -622,6 +648,7 @@ def solve_convex(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_on=
         "plant_window_tightened_steps": n_tight,
         "plant_battery_limit_steps": int(np.count_nonzero(violated)),
         "demand_cut_steps": int(np.count_nonzero(cut)),
+        "machine_idle_steps": 0 if idle is None else int(np.count_nonzero(idle)),
         "iterations": sum(int(p.problem.solver_stats.num_iters or 0) for p in passes),
         "objective_fuel_g": fuel_g,
         "objective_fuel_l_per_100km": (fuel_g / vehicle.engine.fuel_density_g_per_l / (demand.distance_m / 1000.0)

@@ -69,7 +69,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..convex_model import ConvexModel, max_of_pieces, model_or_fit
+from ..convex_model import ConvexModel, electric_power_of_pieces, model_or_fit
 from ..cycles import Demand
 from ..errors import InfeasibleError, SolverError, UserError
 from ..plant import Controls
@@ -116,10 +116,12 @@ class PmpSteps:
     prepared: np.ndarray  # (N, rule.PREP_COLUMNS): ``rule.prepare_step``'s record of each step
     intervals: np.ndarray  # (N, max intervals, rule.IV_COLUMNS): engine-on intervals (traction steps)
     n_intervals: np.ndarray  # (N,) intervals used per step
+    zero_at_idle: bool = False  # the model's P_e(0) = 0 below its pieces (``ConvexModel.electric_zero_at_idle``)
 
     def elec_power(self, te: np.ndarray) -> np.ndarray:
-        """Modelled P_e(T_e) of every step (the max of the electric pieces), W, without P_aux."""
-        return max_of_pieces(np.moveaxis(self.electric_pieces, 0, -1), te)
+        """Modelled P_e(T_e) of every step (the max of the electric pieces; 0 at T_e = 0 with an offset fit),
+        W, without P_aux."""
+        return electric_power_of_pieces(np.moveaxis(self.electric_pieces, 0, -1), te, self.zero_at_idle)
 
     def decide(self, s: float, engine_onoff: bool, battery_losses: bool, sel: np.ndarray | None = None):
         """``rule.decide_step`` on every step (or the steps ``sel``): (engine_on, T_i, T_e, T_brake, P_batt)."""
@@ -207,7 +209,8 @@ def prepare_steps(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear,
     max_iv = rule.max_intervals(fp.shape[0], ep.shape[0])
     prep, iv, n_iv = rule.prepare_steps_loop(k, w, gear, t, fuel_pieces, electric_pieces,
                                              np.ascontiguousarray(ti_max, dtype=float), np.ascontiguousarray(m_lo),
-                                             np.ascontiguousarray(m_hi), p_lo, p_hi, pa, max_iv)
+                                             np.ascontiguousarray(m_hi), p_lo, p_hi, pa, max_iv,
+                                             bool(model.electric_zero_at_idle))
     traction = prep[:, rule.PREP_TRACTION] != 0.0
     standstill = prep[:, rule.PREP_STANDSTILL] != 0.0
     return PmpSteps(k_em=k, w=w, t_dem=t, a0=prep[:, rule.PREP_A0].copy(), standstill=standstill,
@@ -217,7 +220,8 @@ def prepare_steps(model: ConvexModel, shaft_speed_radps, shaft_torque_nm, gear,
                     te_brake=prep[:, rule.PREP_TE_BRAKE].copy(), ti_max=np.ascontiguousarray(ti_max, dtype=float),
                     p_off=prep[:, rule.PREP_P_OFF].copy(), p_brake=prep[:, rule.PREP_P_BRAKE].copy(), p_aux_w=pa,
                     ocv_v=float(model.ocv_v), r_ohm=float(model.r_ohm), fuel_pieces=fuel_pieces,
-                    electric_pieces=electric_pieces, prepared=prep, intervals=iv, n_intervals=n_iv)
+                    electric_pieces=electric_pieces, prepared=prep, intervals=iv, n_intervals=n_iv,
+                    zero_at_idle=bool(model.electric_zero_at_idle))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -287,6 +291,7 @@ class ScalarPmpRule:
         self.p_lo, self.p_hi = battery_power_limits_w(model)
         self.fuel_pieces = np.ascontiguousarray(model.fuel_pieces, dtype=float)  # (P, nodes, 3)
         self.electric_pieces = np.ascontiguousarray(model.electric_pieces, dtype=float)
+        self.zero_at_idle = bool(model.electric_zero_at_idle)  # P_e(0) = 0 below the pieces (offset fits)
         self.fuel_c0_idle = np.array([self._interp([float(v) for v in model.fuel_pieces[i, :, 0]], self.w_idle)
                                       for i in range(model.fuel_pieces.shape[0])])
         self.max_intervals = int(rule.max_intervals(model.fuel_pieces.shape[0], model.electric_pieces.shape[0]))
@@ -313,8 +318,8 @@ class ScalarPmpRule:
             xy = [self.speeds_radps, np.ascontiguousarray(model.engine_torque_max_nm, dtype=float)]
             for ys in (model.machine_torque_min_nm, model.machine_torque_max_nm):
                 xy += [self.speeds_radps, np.ascontiguousarray(ys, dtype=float)]
-        # the torque limits for rule.torque_limits (one tuple: one argument to dispatch)
-        self._limit_tables = (self.w_idle, self.w_max, self.wm_max, *xy, self._vehicle)
+        # the torque limits for rule.torque_limits (one tuple: one argument to dispatch) and the model's P_e(0) flag
+        self._limit_tables = (self.w_idle, self.w_max, self.wm_max, *xy, self._vehicle, self.zero_at_idle)
 
     def _interp(self, ys: list[float], x: float) -> float:
         xs = self._sp
@@ -330,8 +335,9 @@ class ScalarPmpRule:
         return tuple(self._interp(c, w) for c in self._b_fit)  # type: ignore[return-value]
 
     def electric_power_fit(self, w: float, te: float) -> float:
-        """The model's P_e at machine torque te, shaft speed w (max of the electric pieces), W."""
-        return float(rule.electric_power_fit(self.speeds_radps, self.electric_pieces, w, te))
+        """The model's P_e at machine torque te, shaft speed w (max of the electric pieces; 0 at te = 0 with an
+        offset fit), W."""
+        return float(rule.electric_power_fit(self.speeds_radps, self.electric_pieces, w, te, self.zero_at_idle))
 
     def decide(self, w: float, t_dem: float, gear: int, s: float, engine_onoff: bool = True,
                battery_window_w: tuple[float, float] | None = None) -> tuple[bool, float, float, float]:

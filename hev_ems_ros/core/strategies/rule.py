@@ -18,6 +18,14 @@ whose minimiser is Eq. 28 (``eq28_machine_torque``) clipped to the interval; the
 smallest H wins (the first on ties). Battery-loss variant: H = P_fuel + s OCV i(P_batt) with i from
 Eq. 7 (``eq7_battery_current``), projected Newton steps per interval from its lossless point.
 
+Offset electric fits (``ConvexModel.electric_zero_at_idle``, e.g. ``two_branch_offset``): the pieces meet at
+T_e = 0 at P = b0 > 0, but the model's P_e(0) is 0 exactly (machine idle). Every evaluation of the model's
+P_e goes through ``electric_power_at`` (0 at T_e == 0 with that flag, else the max of the pieces, so
+through-origin fits and the paper's quadratic are unchanged bit for bit), and the engine-on search has one
+more candidate, T_e = 0 (T_i = T_dem, P_batt = P_aux; ``PREP_IDLE_OK`` where the engine alone meets the
+demand and P_aux is inside the battery window), taken only when its H is strictly below the intervals' best
+(the way engine off is a candidate beside them). H_on is then convex on each side of 0 with a dip at 0.
+
 Per-step records are rows of float arrays; the ``PREP_*`` and ``IV_*`` constants name the columns.
 Numba compiles without fast-math, so every operation rounds as numpy's elementwise operation does.
 """
@@ -42,7 +50,9 @@ PREP_TE_BRAKE = 7  # T_e when braking / at standstill
 PREP_P_OFF = 8  # modelled P_batt with the engine off (P_e fit + P_aux)
 PREP_P_BRAKE = 9  # modelled P_batt when braking / at standstill
 PREP_A0 = 10  # engine-on fuel power at T_i = 0 (idle's where the engine cannot drive)
-PREP_COLUMNS = 11
+PREP_IDLE_OK = 11  # 1.0: offset model and the engine-on candidate T_e = 0 (machine idle, P_e = 0) is feasible
+PREP_ZERO_AT_IDLE = 12  # 1.0: the model's P_e(0) is 0 below its pieces (``electric_power_at``)
+PREP_COLUMNS = 13
 
 # columns of one engine-on interval (``prepare_step``): H_on = alpha + s beta + (gamma + s delta) T_e
 # + (eps + s zeta) T_e^2 on [x_lo, x_hi]
@@ -109,6 +119,15 @@ def max_of_pieces_at(pieces, x):
     for p in range(1, pieces.shape[0]):
         out = np.maximum(out, pieces[p, 0] + x * (pieces[p, 1] + pieces[p, 2] * x))
     return out
+
+
+@_njit
+def electric_power_at(elec, x, zero_at_idle):
+    """The model's P_e at machine torque x for one step's electric pieces (P, 3): 0 at x == 0 when
+    ``zero_at_idle`` (offset fits: machine idle), else ``max_of_pieces_at`` (``convex_model.electric_power_of_pieces``)."""
+    if zero_at_idle and x == 0.0:
+        return 0.0
+    return max_of_pieces_at(elec, x)
 
 
 @_njit
@@ -184,14 +203,15 @@ def _active_piece(pieces, x):
 
 
 @_njit
-def prepare_step(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w, prep, iv, bps):
+def prepare_step(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w, prep, iv, bps,
+                 zero_at_idle):
     """The s-independent part of one step into ``prep`` (PREP_COLUMNS) and ``iv`` (intervals x
     IV_COLUMNS); returns the number of engine-on intervals (0 off traction).
 
     ``fuel``/``elec``: fuel (c0 at idle where the engine cannot drive) and electric pieces (P, 3) at this
     step's speed, ``ti_max`` the engine torque limit (0 where it cannot drive), ``m_lo``/``m_hi`` the
     machine's, [p_lo, p_hi] the battery power window of P_batt; ``bps`` scratch for the breakpoints
-    (``max_intervals + 1`` floats)."""
+    (``max_intervals + 1`` floats); ``zero_at_idle``: the model's P_e(0) is 0 below its pieces (module docstring)."""
     a0 = fuel[0, 0]
     for p in range(1, fuel.shape[0]):
         a0 = np.maximum(a0, fuel[p, 0])
@@ -202,6 +222,10 @@ def prepare_step(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi
     tol = 1e-9 * np.maximum(1.0, np.abs(te_full))
     off_ok = te_full >= e_lo - tol and te_full <= e_hi + tol
     te_off = clip(te_full, e_lo, e_hi)
+    # machine idle with an offset model: T_e = 0 draws P_aux only, inside the window or not (pieces aside)
+    aux_ok = p_aux_w >= p_lo_w and p_aux_w <= p_hi_w
+    if zero_at_idle and te_full == 0.0 and aux_ok:
+        off_ok, te_off = True, 0.0
     lo = np.maximum(e_lo, (t_dem - ti_max) / k)
     hi = np.minimum(e_hi, te_full)
     on_ok = lo <= hi + tol
@@ -215,9 +239,12 @@ def prepare_step(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi
     prep[PREP_TE_OFF] = te_off
     prep[PREP_OFF_OK] = 1.0 if off_ok else 0.0
     prep[PREP_TE_BRAKE] = te_brake
-    prep[PREP_P_OFF] = max_of_pieces_at(elec, te_off) + p_aux_w
-    prep[PREP_P_BRAKE] = max_of_pieces_at(elec, te_brake) + p_aux_w
+    prep[PREP_P_OFF] = electric_power_at(elec, te_off, zero_at_idle) + p_aux_w
+    prep[PREP_P_BRAKE] = electric_power_at(elec, te_brake, zero_at_idle) + p_aux_w
     prep[PREP_A0] = a0
+    idle_ok = zero_at_idle and traction and aux_ok and t_dem <= ti_max + tol
+    prep[PREP_IDLE_OK] = 1.0 if idle_ok else 0.0
+    prep[PREP_ZERO_AT_IDLE] = 1.0 if zero_at_idle else 0.0
     if not traction:
         return 0
     # breakpoints: ends, T_e = 0, crossings of two fuel pieces (as T_e) or two electric pieces; clipped
@@ -310,7 +337,13 @@ def decide_step(k, t_dem, ti_max, fuel, elec, p_aux_w, ocv_v, r_ohm, prep, iv, n
         return on, 0.0, te, np.minimum(t_dem - k * te, 0.0), prep[PREP_P_BRAKE]
     te_on = best_engine_on_torque(iv, n_iv, s, ocv_v, r_ohm, battery_losses)
     ti_on = np.minimum(t_dem - k * te_on, ti_max)
-    p_on = max_of_pieces_at(elec, te_on) + p_aux_w
+    p_on = electric_power_at(elec, te_on, prep[PREP_ZERO_AT_IDLE] != 0.0) + p_aux_w
+    if prep[PREP_IDLE_OK] != 0.0:  # offset model: machine idle (T_e = 0, P_e = 0) beside the intervals, only if strictly better
+        h_best = eq27_hamiltonian(max_of_pieces_at(fuel, ti_on), p_on, s, ocv_v, r_ohm, battery_losses)
+        ti_idle = np.minimum(t_dem, ti_max)
+        h_idle = eq27_hamiltonian(max_of_pieces_at(fuel, ti_idle), p_aux_w, s, ocv_v, r_ohm, battery_losses)
+        if h_idle < h_best:
+            te_on, ti_on, p_on = 0.0, ti_idle, p_aux_w
     if engine_onoff:
         off_ok = prep[PREP_OFF_OK] != 0.0
         h_on = eq27_hamiltonian(max_of_pieces_at(fuel, ti_on), p_on, s, ocv_v, r_ohm, battery_losses)
@@ -325,8 +358,9 @@ def decide_step(k, t_dem, ti_max, fuel, elec, p_aux_w, ocv_v, r_ohm, prep, iv, n
 
 
 @_njit
-def prepare_steps_loop(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w, max_iv):
-    """``prepare_step`` for every step; fuel, elec (N, P, 3), p_lo/p_hi per step. Returns (prep (N, PREP_COLUMNS),
+def prepare_steps_loop(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w, max_iv, zero_at_idle):
+    """``prepare_step`` for every step; fuel, elec (N, P, 3), p_lo/p_hi per step; ``zero_at_idle`` the model's
+    flag (``ConvexModel.electric_zero_at_idle``). Returns (prep (N, PREP_COLUMNS),
     intervals (N, max_iv, IV_COLUMNS), interval counts (N,))."""
     n = w.size
     prep = np.empty((n, PREP_COLUMNS))
@@ -335,7 +369,7 @@ def prepare_steps_loop(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w
     bps = np.empty(max_iv + 1)
     for j in range(n):
         n_iv[j] = prepare_step(k, w[j], gear[j], t_dem[j], fuel[j], elec[j], ti_max[j], m_lo[j], m_hi[j], p_lo_w[j],
-                               p_hi_w[j], p_aux_w, prep[j], iv[j], bps)
+                               p_hi_w[j], p_aux_w, prep[j], iv[j], bps, zero_at_idle)
     return prep, iv, n_iv
 
 
@@ -416,10 +450,11 @@ def pieces_at_speed(nodes, pieces, w, out):
 def prepare_one(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_dem, p_lo_w, p_hi_w, p_aux_w, max_iv,
                 limits):
     """The s-independent part of one step from the node tables: the limits (``torque_limits`` with ``limits`` =
-    (w_idle, w_max, wm_max, engine x, y, machine min x, y, machine max x, y, vehicle_curves)), the pieces
+    (w_idle, w_max, wm_max, engine x, y, machine min x, y, machine max x, y, vehicle_curves, zero_at_idle), the
+    last the model's ``electric_zero_at_idle`` for ``prepare_step``), the pieces
     interpolated at w, then ``prepare_step``. Returns (fuel, elec, prep, iv, n_iv, ti_max, m_lo, m_hi, m_lo_raw,
     m_hi_raw, t_eng_raw)."""
-    w_idle, w_max, wm_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves = limits
+    w_idle, w_max, wm_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves, zero_at_idle = limits
     can_drive = gear > 0 and 0.0 < w and w <= w_max
     m_lo_raw, m_hi_raw, t_eng_raw, m_lo, m_hi, ti_max = torque_limits(
         k, w, can_drive, wm_max, w_idle, w_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves)
@@ -433,7 +468,8 @@ def prepare_one(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t
     prep = np.empty(PREP_COLUMNS)
     iv = np.empty((max_iv, IV_COLUMNS))
     bps = np.empty(max_iv + 1)
-    n_iv = prepare_step(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w, prep, iv, bps)
+    n_iv = prepare_step(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w, prep, iv, bps,
+                        zero_at_idle)
     return fuel, elec, prep, iv, n_iv, ti_max, m_lo, m_hi, m_lo_raw, m_hi_raw, t_eng_raw
 
 
@@ -450,14 +486,14 @@ def decide_one(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_
 
 
 @_njit
-def electric_power_fit(nodes, electric_pieces, w, te):
-    """The model's P_e at machine torque te and shaft speed w (max of the electric pieces), W."""
+def electric_power_fit(nodes, electric_pieces, w, te, zero_at_idle):
+    """The model's P_e at machine torque te and shaft speed w (``electric_power_at`` of the pieces at w), W."""
     elec = np.empty((electric_pieces.shape[0], 3))
     pieces_at_speed(nodes, electric_pieces, w, elec)
-    return max_of_pieces_at(elec, te)
+    return electric_power_at(elec, te, zero_at_idle)
 
 
 __all__ = ["IV_COLUMNS", "PREP_COLUMNS", "battery_torque_bounds", "best_engine_on_torque", "decide_one",
-           "decide_step", "decide_steps_loop", "electric_power_fit", "eq27_hamiltonian", "eq28_machine_torque",
+           "decide_step", "decide_steps_loop", "electric_power_at", "electric_power_fit", "eq27_hamiltonian", "eq28_machine_torque",
            "eq31_engine_off", "eq7_battery_current", "interp_curve", "larger_root", "machine_torque_window",
            "max_intervals", "prepare_one", "prepare_step", "prepare_steps_loop", "torque_limits"]
