@@ -276,3 +276,18 @@ def test_offline_hands_the_idle_steps_to_cvx(family):
     assert run.runs["cvx"].strategy.info["machine_idle_steps"] > 0
     run2 = solve_offline(vehicle, d, ("pmp", "cvx"), model=two)
     assert run2.runs["cvx"].strategy.info["machine_idle_steps"] == 0
+
+
+def test_cli_fit_reports_the_offset_fit(capsys):
+    import json
+
+    from hev_ems_ros.cli import main
+
+    assert main(["fit", "--fit", OFFSET, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["fit"]["fuel_fit"] == "two_branch" and out["fit"]["electric_fit"] == OFFSET
+    pieces = np.array(out["model"]["electric_pieces"])
+    assert pieces.shape[0] == 2 and np.all(pieces[:, :, 0] >= 0.0) and np.max(pieces[:, :, 0]) > 0.0
+    assert main(["fit", "--fit", OFFSET]) == 0
+    text = capsys.readouterr().out
+    assert "electric two_branch_offset" in text and "c0 W" in text and "P_e(0) = 0 exactly" in text

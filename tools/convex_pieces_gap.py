@@ -5,10 +5,11 @@
 
 For every vehicle: the convex model with each fit (one name for fuel and electric, or FUEL/ELECTRIC;
 "quadratic" is K = 1, the paper's, "two_branch" K = 2, the default, "two_branch_offset" the two-branch fuel fit
-with the offset electric fit (P_e(0) = 0 below the pieces), "maxK" K pieces, convex_model.py / piecewise_fit.py; "per_speed" the candidate fit with the least decision regret on the true maps at each
-speed node, decision_fit.py)
+with the offset electric fit (P_e(0) = 0 below the pieces), "maxK" K pieces, convex_model.py / piecewise_fit.py;
+"per_speed" the candidate fit with the least decision regret on the true maps at each speed node, decision_fit.py)
 and its fit errors (``fit_report``: max relative error, RMS in W, nodes and midpoints); for every cycle
-the DP (engine on/off unless ``--always-on``, default grid) once, then the PMP of each model scored on the
+the DP (engine on/off unless ``--always-on``, default grid or ``--dp-soe-points``) once, then the PMP of each model
+scored on the
 ORIGINAL plant. All models of a cycle share ONE charge correction, s_ref = the on/off PMP factor of the
 DEFAULT model (so that only the decisions differ between the columns; docs/PLANT.md, Scoring).
 Gap = 100 (corrected PMP fuel - corrected DP fuel) / corrected DP fuel.
@@ -61,14 +62,15 @@ def fit_errors(vehicle, fits) -> dict[str, dict]:
     return out
 
 
-def gaps(vehicle, cycle: str, models: dict[str, dict], engine_onoff: bool) -> dict:
+def gaps(vehicle, cycle: str, models: dict[str, dict], engine_onoff: bool, dp_soe_points: int | None = None) -> dict:
     demand = compute_demand(load_cycle(cycle), vehicle)
     default = fit_convex_model(vehicle)
     s_ref = reference_factor(solve_pmp(vehicle, demand, engine_onoff=True, model=default))
-    dp = solve_dp(vehicle, demand, engine_onoff=engine_onoff)
+    dp = solve_dp(vehicle, demand, engine_onoff=engine_onoff, **({"n_soe": dp_soe_points} if dp_soe_points else {}))
     dp_score = evaluate(vehicle, demand, dp.controls, 0.5, s_ref)[0]
     row = {"vehicle": vehicle.name, "cycle": cycle, "engine_onoff": engine_onoff, "s_ref": s_ref,
-           "dp_fuel_corrected_g": dp_score.fuel_corrected_g, "dp_feasible": dp_score.feasible, "pmp": {}}
+           "dp_fuel_corrected_g": dp_score.fuel_corrected_g, "dp_feasible": dp_score.feasible,
+           "dp_soe_points": dp_soe_points, "pmp": {}}
     for fit, m in models.items():
         try:
             res = solve_pmp(vehicle, demand, engine_onoff=engine_onoff, model=m["model"])
@@ -91,6 +93,8 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"comma-separated, each FIT (fuel and electric) or FUEL/ELECTRIC, of {', '.join(ALL_FITS)}; "
                     f"or {PER_SPEED} (decision_fit.py)")
     ap.add_argument("--always-on", action="store_true", help="engine always on (default: on/off)")
+    ap.add_argument("--dp-soe-points", type=int, default=None, metavar="N",
+                    help="DP SoE grid size (default: the DP's own; all fits of a cycle share the one DP)")
     ap.add_argument("--json", action="store_true", help="print JSON")
     ap.add_argument("--progress", action="store_true", help="one line per cycle on stderr (also with --json)")
     args = ap.parse_args(argv)
@@ -109,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             models = fit_errors(v, fits)
             rows = []
             for c in cycles:
-                rows.append(gaps(v, c, models, not args.always_on))
+                rows.append(gaps(v, c, models, not args.always_on, args.dp_soe_points))
                 if args.progress or not args.json:
                     r = rows[-1]
                     print(f"  {v.name} {c}: " + "  ".join(

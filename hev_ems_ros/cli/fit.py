@@ -1,4 +1,5 @@
-"""``hev-ems fit [--vehicle NAME|YAML] [--fit quadratic|two_branch|two_branch_offset] [--soe-ref 0.5] [--json] [--plot PNG]``.
+"""``hev-ems fit [--vehicle NAME|YAML] [--fit quadratic|two_branch|two_branch_offset] [--soe-ref 0.5] [--json]
+[--plot PNG]``.
 
 The convex model the strategies use, and its errors against the vehicle's maps, next to the errors of the
 paper's single quadratics (Eq. 25-26), the reference. With ``--fit two_branch`` (the default) the model is,
@@ -22,9 +23,9 @@ from hev_ems_ros.core.convex_model import (
     DEFAULT_FUEL_FIT,
     FITS,
     ConvexModel,
-    fit_pair,
     FitReport,
     fit_convex_model,
+    fit_pair,
     fit_report,
     paper_quadratic_model,
     piece_crossings_nm,
@@ -65,7 +66,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--fit", choices=FITS, default=None,
                    help="model of both fuel and electric power: two_branch (max of two convex quadratics per "
                    "speed), quadratic (the paper's single quadratic) or two_branch_offset (two_branch fuel; electric "
-                   "branches with a shared offset and P_e(0) = 0, measured, not the default); default: the model's default "
+                   "branches with a shared offset and P_e(0) = 0, measured, not the default); default: the model's "
+                   "default "
                    f"(fuel {DEFAULT_FUEL_FIT}, electric {DEFAULT_ELECTRIC_FIT})")
     p.add_argument("--soe-ref", type=float, default=0.5, metavar="SOE",
                    help="state of energy at which OCV, R and the current limits are frozen (default 0.5)")
@@ -327,8 +329,11 @@ def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.soe_ref <= 1.0:
         raise UserError(f"--soe-ref must be in [0, 1], got {args.soe_ref}")
     vehicle = load_vehicle(args.vehicle)
-    fits = {} if args.fit is None else dict(zip(("fuel_fit", "electric_fit"), fit_pair(args.fit)))
-    model = fit_convex_model(vehicle, soe_ref=args.soe_ref, **fits)
+    if args.fit is None:
+        model = fit_convex_model(vehicle, soe_ref=args.soe_ref)
+    else:
+        fuel_fit, electric_fit = fit_pair(args.fit)
+        model = fit_convex_model(vehicle, soe_ref=args.soe_ref, fuel_fit=fuel_fit, electric_fit=electric_fit)
     report = fit_report(model, vehicle)
     paper = report if model.single_quadratic else fit_report(paper_quadratic_model(model), vehicle)
     if args.plot is not None:

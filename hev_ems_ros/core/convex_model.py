@@ -167,8 +167,8 @@ class ConvexModel:
     def electric_power_w(self, speed_radps: np.ndarray | float, machine_torque_nm: np.ndarray | float) -> np.ndarray:
         """Modelled P_e(T_e, w) at SHAFT speed w, machine torque T_e, W: the max of the electric pieces
         (0 at T_e = 0 exactly with an offset fit, ``electric_zero_at_idle``)."""
-        return electric_power_of_pieces(self.electric_pieces_at(speed_radps), np.asarray(machine_torque_nm, dtype=float),
-                                        self.electric_zero_at_idle)
+        return electric_power_of_pieces(self.electric_pieces_at(speed_radps),
+                                        np.asarray(machine_torque_nm, dtype=float), self.electric_zero_at_idle)
 
     def to_dict(self) -> dict:
         out = {k: _jsonable(getattr(self, k)) for k in self.__dataclass_fields__}

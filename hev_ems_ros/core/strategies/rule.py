@@ -124,7 +124,8 @@ def max_of_pieces_at(pieces, x):
 @_njit
 def electric_power_at(elec, x, zero_at_idle):
     """The model's P_e at machine torque x for one step's electric pieces (P, 3): 0 at x == 0 when
-    ``zero_at_idle`` (offset fits: machine idle), else ``max_of_pieces_at`` (``convex_model.electric_power_of_pieces``)."""
+    ``zero_at_idle`` (offset fits: machine idle), else ``max_of_pieces_at``
+    (``convex_model.electric_power_of_pieces``)."""
     if zero_at_idle and x == 0.0:
         return 0.0
     return max_of_pieces_at(elec, x)
@@ -338,7 +339,7 @@ def decide_step(k, t_dem, ti_max, fuel, elec, p_aux_w, ocv_v, r_ohm, prep, iv, n
     te_on = best_engine_on_torque(iv, n_iv, s, ocv_v, r_ohm, battery_losses)
     ti_on = np.minimum(t_dem - k * te_on, ti_max)
     p_on = electric_power_at(elec, te_on, prep[PREP_ZERO_AT_IDLE] != 0.0) + p_aux_w
-    if prep[PREP_IDLE_OK] != 0.0:  # offset model: machine idle (T_e = 0, P_e = 0) beside the intervals, only if strictly better
+    if prep[PREP_IDLE_OK] != 0.0:  # offset model: machine idle (T_e = 0, P_e = 0), taken only if strictly better
         h_best = eq27_hamiltonian(max_of_pieces_at(fuel, ti_on), p_on, s, ocv_v, r_ohm, battery_losses)
         ti_idle = np.minimum(t_dem, ti_max)
         h_idle = eq27_hamiltonian(max_of_pieces_at(fuel, ti_idle), p_aux_w, s, ocv_v, r_ohm, battery_losses)
@@ -358,7 +359,8 @@ def decide_step(k, t_dem, ti_max, fuel, elec, p_aux_w, ocv_v, r_ohm, prep, iv, n
 
 
 @_njit
-def prepare_steps_loop(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w, max_iv, zero_at_idle):
+def prepare_steps_loop(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi_w, p_aux_w, max_iv,
+                       zero_at_idle):
     """``prepare_step`` for every step; fuel, elec (N, P, 3), p_lo/p_hi per step; ``zero_at_idle`` the model's
     flag (``ConvexModel.electric_zero_at_idle``). Returns (prep (N, PREP_COLUMNS),
     intervals (N, max_iv, IV_COLUMNS), interval counts (N,))."""
@@ -494,6 +496,7 @@ def electric_power_fit(nodes, electric_pieces, w, te, zero_at_idle):
 
 
 __all__ = ["IV_COLUMNS", "PREP_COLUMNS", "battery_torque_bounds", "best_engine_on_torque", "decide_one",
-           "decide_step", "decide_steps_loop", "electric_power_at", "electric_power_fit", "eq27_hamiltonian", "eq28_machine_torque",
+           "decide_step", "decide_steps_loop", "electric_power_at", "electric_power_fit", "eq27_hamiltonian",
+           "eq28_machine_torque",
            "eq31_engine_off", "eq7_battery_current", "interp_curve", "larger_root", "machine_torque_window",
            "max_intervals", "prepare_one", "prepare_step", "prepare_steps_loop", "torque_limits"]
