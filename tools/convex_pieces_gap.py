@@ -9,8 +9,7 @@ with the offset electric fit (P_e(0) = 0 below the pieces), "maxK" K pieces, con
 "per_speed" the candidate fit with the least decision regret on the true maps at each speed node, decision_fit.py)
 and its fit errors (``fit_report``: max relative error, RMS in W, nodes and midpoints); for every cycle
 the DP (engine on/off unless ``--always-on``, default grid or ``--dp-soe-points``) once, then the PMP of each model
-scored on the
-ORIGINAL plant. All models of a cycle share ONE charge correction, s_ref = the on/off PMP factor of the
+scored on the ORIGINAL plant. All models of a cycle share ONE charge correction, s_ref = the on/off PMP factor of the
 DEFAULT model (so that only the decisions differ between the columns; docs/PLANT.md, Scoring).
 Gap = 100 (corrected PMP fuel - corrected DP fuel) / corrected DP fuel.
 
