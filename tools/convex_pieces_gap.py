@@ -1,7 +1,7 @@
 """K convex pieces per speed node: fit error and the offline analytical PMP's gap to DP, per K.
 
     .venv/bin/python tools/convex_pieces_gap.py [--vehicles default,PATH] [--cycles nedc,...]
-        [--fits quadratic,two_branch,max3,max4] [--always-on] [--json]
+        [--fits quadratic,two_branch,max3,max4] [--always-on] [--no-start-cost] [--dp-soe-points N] [--json]
 
 For every vehicle: the convex model with each fit (one name for fuel and electric, or FUEL/ELECTRIC;
 "quadratic" is K = 1, the paper's, "two_branch" K = 2, the default, "two_branch_offset" the two-branch fuel fit
@@ -61,7 +61,8 @@ def fit_errors(vehicle, fits) -> dict[str, dict]:
     return out
 
 
-def gaps(vehicle, cycle: str, models: dict[str, dict], engine_onoff: bool, dp_soe_points: int | None = None) -> dict:
+def gaps(vehicle, cycle: str, models: dict[str, dict], engine_onoff: bool, dp_soe_points: int | None = None,
+         plant_soe: bool = False) -> dict:
     demand = compute_demand(load_cycle(cycle), vehicle)
     default = fit_convex_model(vehicle)
     s_ref = reference_factor(solve_pmp(vehicle, demand, engine_onoff=True, model=default))
@@ -70,9 +71,12 @@ def gaps(vehicle, cycle: str, models: dict[str, dict], engine_onoff: bool, dp_so
     row = {"vehicle": vehicle.name, "cycle": cycle, "engine_onoff": engine_onoff, "s_ref": s_ref,
            "dp_fuel_corrected_g": dp_score.fuel_corrected_g, "dp_feasible": dp_score.feasible,
            "dp_soe_points": dp_soe_points, "pmp": {}}
-    for fit, m in models.items():
+    runs = [(fit, m, False) for fit, m in models.items()]
+    if plant_soe:  # the same models, the PMP meeting the final SoE on the PLANT (no charge correction needed)
+        runs += [(f"{fit}@plant", m, True) for fit, m in models.items()]
+    for fit, m, on_plant in runs:
         try:
-            res = solve_pmp(vehicle, demand, engine_onoff=engine_onoff, model=m["model"])
+            res = solve_pmp(vehicle, demand, engine_onoff=engine_onoff, model=m["model"], plant_soe_target=on_plant)
         except UserError as exc:
             row["pmp"][fit] = {"error": str(exc)}
             continue
@@ -92,6 +96,11 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"comma-separated, each FIT (fuel and electric) or FUEL/ELECTRIC, of {', '.join(ALL_FITS)}; "
                     f"or {PER_SPEED} (decision_fit.py)")
     ap.add_argument("--always-on", action="store_true", help="engine always on (default: on/off)")
+    ap.add_argument("--no-start-cost", action="store_true",
+                    help="the vehicles without engine start cost and min on/off times (the paper's setting)")
+    ap.add_argument("--plant-soe", action="store_true",
+                    help="also each fit's PMP meeting the final SoE on the plant (solve_pmp(plant_soe_target=True)), "
+                    "as FIT@plant")
     ap.add_argument("--dp-soe-points", type=int, default=None, metavar="N",
                     help="DP SoE grid size (default: the DP's own; all fits of a cycle share the one DP)")
     ap.add_argument("--json", action="store_true", help="print JSON")
@@ -106,17 +115,20 @@ def main(argv: list[str] | None = None) -> int:
             vehicles = [load_vehicle(v) for v in args.vehicles.split(",") if v]
         else:
             vehicles = [load_vehicle()] + ([load_vehicle(INSIGHT)] if INSIGHT.is_file() else [])
+        if args.no_start_cost:
+            vehicles = [v.without_start_cost() for v in vehicles]
         cycles = [c for c in args.cycles.split(",") if c] if args.cycles else list(bundled_cycle_names())
-        out = {"fits": fits, "engine_onoff": not args.always_on, "target_pct": TARGET_PCT, "vehicles": []}
+        out = {"fits": fits, "engine_onoff": not args.always_on, "start_cost": not args.no_start_cost,
+               "plant_soe": args.plant_soe, "target_pct": TARGET_PCT, "vehicles": []}
         for v in vehicles:
             models = fit_errors(v, fits)
             rows = []
             for c in cycles:
-                rows.append(gaps(v, c, models, not args.always_on, args.dp_soe_points))
+                rows.append(gaps(v, c, models, not args.always_on, args.dp_soe_points, args.plant_soe))
                 if args.progress or not args.json:
                     r = rows[-1]
                     print(f"  {v.name} {c}: " + "  ".join(
-                        f"{f} {r['pmp'][f].get('gap_pct', float('nan')):+.2f}" for f in fits), file=sys.stderr)
+                        f"{f} {p.get('gap_pct', float('nan')):+.2f}" for f, p in r["pmp"].items()), file=sys.stderr)
             out["vehicles"].append({
                 "vehicle": v.name, "source": v.source,
                 "fit": {f: {k: val for k, val in m.items() if k != "model"} for f, m in models.items()},
@@ -132,13 +144,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def render(out: dict) -> str:
-    fits = out["fits"]
+    fits = out["fits"] + ([f"{f}@plant" for f in out["fits"]] if out.get("plant_soe") else [])
     lines = []
     for v in out["vehicles"]:
         lines.append(f"\n{v['vehicle']}: fit errors (max relative % / RMS W; nodes and midpoints)\n")
         lines.append("| fit | pieces fuel/elec | fuel max % | fuel RMS W | elec max % | elec RMS W | fit s |")
         lines.append("|---|---|---|---|---|---|---|")
-        for f in fits:
+        for f in out["fits"]:
             m = v["fit"][f]
             lines.append(f"| {f} | {m['pieces'][0]}/{m['pieces'][1]} | {100 * m['fuel_max_rel_err']:.2f} | "
                          f"{m['fuel_rms_w']:.0f} | {100 * m['elec_max_rel_err']:.2f} | {m['elec_rms_w']:.0f} | "

@@ -81,6 +81,11 @@ from .plant_window import PLANT_NEAR_LIMIT, PLANT_SOE_NEAR, PLANT_WINDOW_MARGIN,
 S_MAX = 1000.0  # widest equivalence factor tried (dimensionless: W of fuel per W of battery power)
 SOE_TOL = 1e-10  # bisection stops when |SoE_N - target| <= SOE_TOL
 S_REL_TOL = 1e-12  # ... or when the bracket is this narrow (relative): a jump
+# plant-window solves of ``solve_pmp`` (the first included); offset electric fits get more: their PMP's SoE dips
+# lower mid-cycle (default vehicle, ARTEMIS motorway 130: the model SoE to 0.19, 14 steps on the plant's soe_min
+# after 2 passes, none after 4; docs/CONVEX_MODEL_GAP.md "offset"). Through-origin fits keep 2 (their results).
+PLANT_WINDOW_PASSES = 2
+PLANT_WINDOW_PASSES_OFFSET = 4
 
 
 # ---------------------------------------------------------------------------------------------
@@ -665,7 +670,8 @@ def solve_pmp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff:
     if respect_plant_battery:
         violated, bw = _plant_window_check(vehicle, model, st, demand, (on, ti, te, tb), soe[:-1], soe0)
         passes = 1
-        while violated.any() and passes < 2:
+        max_passes = PLANT_WINDOW_PASSES_OFFSET if model.electric_zero_at_idle else PLANT_WINDOW_PASSES
+        while violated.any() and passes < max_passes:
             passes += 1
             window = f"frozen + plant ({passes} passes)"
             st = prepare_steps(model, demand.shaft_speed_radps, demand.shaft_torque_nm, demand.gear, vehicle, bw)
