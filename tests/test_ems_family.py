@@ -36,3 +36,22 @@ def test_report_cycles_and_names():
     assert np.array_equal(c1.speed_mps, c2.speed_mps)
     with pytest.raises(UserError, match="random_<integer seed>"):
         ef.cycle_by_name("random_x")
+
+
+def test_table_fit_sets_the_ems_model_and_keeps_the_references(monkeypatch):
+    """``--fit`` of the report tool: the EMS decides on that convex model; rows keep one reference cache."""
+    from hev_ems_ros.core.vehicle import load_vehicle
+
+    seen = []
+
+    def fake_row(vehicle, cycle, ems_params, cache, soe0=0.5, ems=None):
+        seen.append((ems.model.electric_fit, cache.path))
+        return {"vehicle": vehicle.name, "cycle": cycle}
+
+    monkeypatch.setattr(ef, "row", fake_row)
+    veh = load_vehicle()
+    ef.table([veh], ["nedc", "udds"], None, None, fit="two_branch_offset")
+    ef.table([veh], ["nedc"], None, None)
+    assert seen == [("two_branch_offset", None), ("two_branch_offset", None), ("two_branch", None)]
+    with pytest.raises(UserError, match="fit must be one of"):
+        ef.table([veh], ["nedc"], None, None, fit="nope")

@@ -46,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--safety", action="store_true", help="no DP: every family vehicle x the cycles against the "
                     "plant's limits (unmet demand beyond the trace-miss steps, SoE window)")
     ap.add_argument("--rules", default=None, help="comma-separated decision rules, one table each (analytical, map)")
+    ap.add_argument("--fit", default=None, help="the convex model the EMS decides on (a `hev-ems fit --fit` name, e.g. "
+                    "two_branch_offset; default: the default model); the DP references and s_ref stay the default's")
     args = ap.parse_args(argv)
     try:
         vehicles = ef.test_vehicles() if args.set == "test" else ef.training_vehicles()
@@ -73,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
         tables = []
         for rule in rules:
             p = params if rule is None else {**params, "rule": rule}
-            rows = ef.table(vehicles, cycles, p, args.cache, progress)
+            rows = ef.table(vehicles, cycles, p, args.cache, progress, fit=args.fit)
             tables.append((rule, p, rows, ef.worst_by_cycle(rows)))
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -81,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     out = []
     for _rule, p, rows, worst in tables:
         text = (f"`tools/ems_family_report.py --set {args.set} --cycles {args.cycles}"
+                + (f" --fit {args.fit}" if args.fit else "")
                 + "".join(f" --param {k}={v}" for k, v in p.items()) + "`\n\n"
                 + ef.format_rows(rows) + "\n\nWorst case per cycle:\n\n" + ef.format_worst(worst) + "\n")
         if args.doc is not None:
@@ -90,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
             except UserError as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return 2
-        out.append({"set": args.set, "split": ef.split(), "params": p, "rows": rows, "worst": worst})
+        out.append({"set": args.set, "split": ef.split(), "params": p, "fit": args.fit, "rows": rows, "worst": worst})
         if not args.json:
             print(text)
     if args.json:

@@ -235,13 +235,21 @@ def safety_row(vehicle: Vehicle, cycle: str, ems_params: dict | None = None, soe
 
 
 def table(vehicles: list[Vehicle], cycles: list[str], ems_params: dict | None = None, cache_path: Path | None = None,
-          progress=None) -> list[dict[str, Any]]:
+          progress=None, fit: str | None = None) -> list[dict[str, Any]]:
+    """Rows of ``row`` for every vehicle x cycle. ``fit``: the convex model the EMS decides on (a ``--fit`` name,
+    ``convex_model.fit_pair``; default: the default model); the references (DP, and s_ref from the default
+    model's PMP) stay the same, so tables with different fits compare on one yardstick."""
+    from .convex_model import fit_convex_model, fit_pair
     from .strategies.adaptive import OnlineEms
 
     cache = ReferenceCache(cache_path)
     rows = []
     for v in vehicles:
-        ems = OnlineEms(v, "adaptive", ems_params or {})
+        model = None
+        if fit is not None:
+            fuel_fit, electric_fit = fit_pair(fit)
+            model = fit_convex_model(v, fuel_fit=fuel_fit, electric_fit=electric_fit)
+        ems = OnlineEms(v, "adaptive", ems_params or {}, model=model)
         for c in cycles:
             r = row(v, c, ems_params, cache, ems=ems)
             rows.append(r)

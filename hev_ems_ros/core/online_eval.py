@@ -149,14 +149,16 @@ def online_row(vehicle: Vehicle, cycle: str, demand, ems: OnlineEms, ref: dict[s
 
 
 def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5, dp_cache: Path | None = None,
-                 progress: bool = False) -> list[dict[str, Any]]:
+                 progress: bool = False, fit: str | None = None) -> list[dict[str, Any]]:
     """One row per (vehicle, cycle): online adaptive EMS vs DP and offline PMP (engine on/off).
 
     ``gap_pct`` = 100 (corrected fuel online - DP) / DP, corrected with the offline PMP's s_ref.
     ``dp_cache``: a JSON file that keeps DP/PMP figures between calls (keyed by vehicle, cycle and the
     convex model's fits; delete it when DP, the plant or a vehicle file changes: the key cannot see that).
+    ``fit``: the convex model the EMS decides on (a ``--fit`` name, ``convex_model.fit_pair``); the reference
+    (DP, and s_ref from the PMP) stays the default model's, so tables with different fits share one yardstick.
     """
-    from .convex_model import fit_convex_model
+    from .convex_model import fit_convex_model, fit_pair
     from .cycles import compute_demand, load_cycle
     from .offline import solve_offline
 
@@ -166,7 +168,11 @@ def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5
     rows = []
     for vehicle in vehicles:
         model = fit_convex_model(vehicle)
-        ems = OnlineEms(vehicle, "adaptive", params or {}, model=model)
+        ems_model = model
+        if fit is not None:
+            fuel_fit, electric_fit = fit_pair(fit)
+            ems_model = fit_convex_model(vehicle, fuel_fit=fuel_fit, electric_fit=electric_fit)
+        ems = OnlineEms(vehicle, "adaptive", params or {}, model=ems_model)
         for cycle in cycles:
             demand = compute_demand(load_cycle(cycle), vehicle)
             key = _dp_key(vehicle, cycle, model)
@@ -217,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--param", action="append", default=[], help="EMS parameter NAME=VALUE (repeatable)")
     ap.add_argument("--dp-cache", type=Path, default=None, help="JSON file caching the DP/PMP reference "
                     "(keyed by vehicle, cycle and model fits; delete it after a change to DP, the plant or a vehicle)")
+    ap.add_argument("--fit", default=None, help="the convex model the EMS decides on (a `hev-ems fit --fit` name, e.g. "
+                    "two_branch_offset; default: the default model); the DP reference and s_ref stay the default's")
     ap.add_argument("--json", action="store_true", help="print the rows as JSON")
     args = ap.parse_args(argv)
     try:
@@ -229,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
             name, _, value = item.partition("=")
             params[name] = _parse_value(value)
         rows = online_table(vehicles, [c for c in args.cycles.split(",") if c], params, dp_cache=args.dp_cache,
-                            progress=not args.json)
+                            progress=not args.json, fit=args.fit)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
