@@ -542,6 +542,19 @@ class SimNode(Node):
                 return
             if not self.apply(k, self._reply):
                 return
+            if first:
+                self._wait_first_delivered()
+
+    def _wait_first_delivered(self) -> None:
+        """After step 0: wait until every matched reliable reader (a recorder) acknowledged its demand and
+        state. Discovery is two-sided: a reader this writer has matched may not have matched the writer yet,
+        and would drop the first steps once more than the history depth were sent (seen under load: a
+        recording that began at step 78)."""
+        from rclpy.duration import Duration
+
+        for pub in (self._pub_demand, self._pub_state):
+            if self.context.ok():
+                pub.wait_for_all_acked(Duration(seconds=float(self.p["start_timeout_s"])))
 
     def _run_realtime(self, executor) -> None:
         period = 1.0 / self.p["rate_hz"]
