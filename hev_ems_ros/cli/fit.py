@@ -24,8 +24,7 @@ from hev_ems_ros.core.convex_model import (
     FITS,
     ConvexModel,
     FitReport,
-    fit_convex_model,
-    fit_pair,
+    fit_named,
     fit_report,
     paper_quadratic_model,
     piece_crossings_nm,
@@ -329,11 +328,7 @@ def run(args: argparse.Namespace) -> int:
     if not 0.0 <= args.soe_ref <= 1.0:
         raise UserError(f"--soe-ref must be in [0, 1], got {args.soe_ref}")
     vehicle = load_vehicle(args.vehicle)
-    if args.fit is None:
-        model = fit_convex_model(vehicle, soe_ref=args.soe_ref)
-    else:
-        fuel_fit, electric_fit = fit_pair(args.fit)
-        model = fit_convex_model(vehicle, soe_ref=args.soe_ref, fuel_fit=fuel_fit, electric_fit=electric_fit)
+    model = fit_named(vehicle, args.fit, soe_ref=args.soe_ref)
     report = fit_report(model, vehicle)
     paper = report if model.single_quadratic else fit_report(paper_quadratic_model(model), vehicle)
     if args.plot is not None:

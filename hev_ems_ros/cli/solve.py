@@ -133,10 +133,9 @@ def run(args: argparse.Namespace) -> int:
     dp_options = {"n_soe": args.dp_soe_points} if args.dp_soe_points else None
     model = None
     if args.fit:
-        from hev_ems_ros.core.convex_model import fit_convex_model, fit_pair
+        from hev_ems_ros.core.convex_model import fit_named
 
-        fuel_fit, electric_fit = fit_pair(args.fit)
-        model = fit_convex_model(vehicle, fuel_fit=fuel_fit, electric_fit=electric_fit)
+        model = fit_named(vehicle, args.fit)
     result = solve_offline(vehicle, demand, methods, engine_onoff=not args.no_engine_onoff, soe0=args.soe0,
                            dp_options=dp_options, model=model, progress=None if not args.json else False,
                            pmp_battery_losses=args.battery_losses)

@@ -481,6 +481,14 @@ def fit_pair(fit: str) -> tuple[str, str]:
     return ("two_branch", fit) if fit in OFFSET_FITS else (fit, fit)
 
 
+def fit_named(vehicle: Vehicle, fit: str | None = None, soe_ref: float = 0.5) -> ConvexModel:
+    """``fit_convex_model`` for a command's ``--fit`` name (``fit_pair``); None: the default fits."""
+    if fit is None:
+        return fit_convex_model(vehicle, soe_ref=soe_ref)
+    fuel_fit, electric_fit = fit_pair(fit)
+    return fit_convex_model(vehicle, soe_ref=soe_ref, fuel_fit=fuel_fit, electric_fit=electric_fit)
+
+
 def _branch_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[np.ndarray, ...]:
     """Generating [T_min, 0] and motoring [0, T_max] samples (ascending), their true P_e."""
     mach = vehicle.machine

@@ -239,17 +239,13 @@ def table(vehicles: list[Vehicle], cycles: list[str], ems_params: dict | None = 
     """Rows of ``row`` for every vehicle x cycle. ``fit``: the convex model the EMS decides on (a ``--fit`` name,
     ``convex_model.fit_pair``; default: the default model); the references (DP, and s_ref from the default
     model's PMP) stay the same, so tables with different fits compare on one yardstick."""
-    from .convex_model import fit_convex_model, fit_pair
+    from .convex_model import fit_named
     from .strategies.adaptive import OnlineEms
 
     cache = ReferenceCache(cache_path)
     rows = []
     for v in vehicles:
-        model = None
-        if fit is not None:
-            fuel_fit, electric_fit = fit_pair(fit)
-            model = fit_convex_model(v, fuel_fit=fuel_fit, electric_fit=electric_fit)
-        ems = OnlineEms(v, "adaptive", ems_params or {}, model=model)
+        ems = OnlineEms(v, "adaptive", ems_params or {}, model=fit_named(v, fit))
         for c in cycles:
             r = row(v, c, ems_params, cache, ems=ems)
             rows.append(r)

@@ -158,7 +158,7 @@ def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5
     ``fit``: the convex model the EMS decides on (a ``--fit`` name, ``convex_model.fit_pair``); the reference
     (DP, and s_ref from the PMP) stays the default model's, so tables with different fits share one yardstick.
     """
-    from .convex_model import fit_convex_model, fit_pair
+    from .convex_model import fit_convex_model, fit_named
     from .cycles import compute_demand, load_cycle
     from .offline import solve_offline
 
@@ -168,11 +168,7 @@ def online_table(vehicles, cycles, params: dict | None = None, soe0: float = 0.5
     rows = []
     for vehicle in vehicles:
         model = fit_convex_model(vehicle)
-        ems_model = model
-        if fit is not None:
-            fuel_fit, electric_fit = fit_pair(fit)
-            ems_model = fit_convex_model(vehicle, fuel_fit=fuel_fit, electric_fit=electric_fit)
-        ems = OnlineEms(vehicle, "adaptive", params or {}, model=ems_model)
+        ems = OnlineEms(vehicle, "adaptive", params or {}, model=model if fit is None else fit_named(vehicle, fit))
         for cycle in cycles:
             demand = compute_demand(load_cycle(cycle), vehicle)
             key = _dp_key(vehicle, cycle, model)

@@ -194,7 +194,7 @@ def run_case(case: Case) -> dict[str, Any]:
 def _solve(case: Case) -> dict[str, Any]:
     import numpy as np
 
-    from .convex_model import fit_convex_model, fit_pair
+    from .convex_model import fit_named
     from .cycles import compute_demand
     from .offline import solve_offline
 
@@ -203,8 +203,7 @@ def _solve(case: Case) -> dict[str, Any]:
     cycle = case_cycle(case.cycle, p.get("duration_s"))
     demand = compute_demand(cycle, vehicle)
     fit = p.get("fit", "two_branch")
-    fuel_fit, electric_fit = fit_pair(fit)
-    model = fit_convex_model(vehicle, fuel_fit=fuel_fit, electric_fit=electric_fit)
+    model = fit_named(vehicle, fit)
     soe0 = float(p.get("soe0", 0.5))
     onoff = bool(p.get("engine_onoff", True))
     base = {"vehicle_name": vehicle.name, "distance_km": demand.distance_m / 1000.0}
