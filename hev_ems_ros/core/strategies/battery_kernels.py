@@ -6,7 +6,8 @@
 * The battery-limited candidates (``BatteryExtremes``, ``battery_extremes``, ``limited_candidates``): per step the
   controls at which the battery's own power limits bind at a given SoE, as the plant would saturate
   (docs: ``dp.py``'s module docstring, "Battery-limited extremes").
-* ``njit``: numba's ``njit`` with the on-disk cache (``vehicle.map_kernels.njit``).
+* ``njit``: numba's ``njit`` with the on-disk cache, ``compile_once``: a module's warm-up run once per process
+  (both ``vehicle.map_kernels``').
 """
 from __future__ import annotations
 
@@ -16,11 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import UserError
-from ..vehicle.map_kernels import interp1 as interp  # noqa: F401 (bk.interp) maps.interp_scalar compiled (Curve.scalar)
 from ..vehicle.map_kernels import (
+    compile_once,  # noqa: F401 (bk.compile_once) the strategies' warm-ups
     lerp_axis,  # a Grid's y stage (Grid.scalar's rule)
     njit,  # numba.njit with the on-disk cache
 )
+from ..vehicle.map_kernels import interp1 as interp  # noqa: F401 (bk.interp) maps.interp_scalar compiled (Curve.scalar)
 from ..vehicle.maps import _locate
 from ..vehicle.model import Vehicle
 

@@ -69,6 +69,7 @@ from .base import StrategyResult
 from .battery_kernels import (
     BatteryExtremes,
     battery_extremes,
+    compile_once,
     ext_power,
     interp,
     limited_candidates,
@@ -447,15 +448,10 @@ def _progress_bar(progress, total: int):
     return tqdm(total=total, desc="DP backward", unit="step", file=sys.stderr, delay=1.0, leave=False)
 
 
-_COMPILED = False
-
-
-def warm_up() -> float:
-    """Compile (or load from the cache) the kernels on a 2-step toy problem; returns the seconds spent."""
-    global _COMPILED
-    if _COMPILED:
-        return 0.0
-    t0 = time.perf_counter()
+@compile_once
+def warm_up() -> None:
+    """Compile (or load from the cache) the kernels on a 2-step toy problem (once per process: returns the
+    seconds spent, 0 afterwards)."""
     f64 = np.float64
     tab = np.array([0.0, 1.0])
     fuel = np.zeros((1, 2))
@@ -473,8 +469,6 @@ def warm_up() -> float:
     _forward(f64(0.5), fuel, power, cnt, dt, tab, tab + 1, tab + 1, tab + 1, f64(0.0), f64(10.0), f64(0.0), f64(1.0),
              f64(1.0), np.zeros((2, 3)), np.zeros(2, dtype=np.int64), np.zeros(2), np.zeros(2), f64(0.5),
              np.zeros(1, dtype=np.int64), np.zeros(1), ext, np.zeros(1), np.zeros(1))
-    _COMPILED = True
-    return time.perf_counter() - t0
 
 
 def default_n_soe(vehicle: Vehicle) -> int:

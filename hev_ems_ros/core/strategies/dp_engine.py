@@ -41,7 +41,16 @@ from ..plant import Controls
 from ..trace_miss import find_trace_miss
 from ..vehicle.model import Vehicle
 from .base import StrategyResult
-from .battery_kernels import ext_power, interp, limited_candidates, next_soe, njit, no_extremes, power_bounds
+from .battery_kernels import (
+    compile_once,
+    ext_power,
+    interp,
+    limited_candidates,
+    next_soe,
+    njit,
+    no_extremes,
+    power_bounds,
+)
 from .dp import (
     FINAL_SOE_RULE,
     SOE_EPS,
@@ -328,8 +337,9 @@ def _forward_states(soe0, e0, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_s
 # ---------------------------------------------------------------------------------------------
 
 
+@compile_once
 def _warm_up_states() -> None:
-    """Compile (or load from numba's cache) the kernels on a toy problem."""
+    """Compile (or load from numba's cache) the kernels on a toy problem (once per process)."""
     f64 = np.float64
     tab = np.array([0.0, 1.0])
     one = np.zeros((1, 1))
@@ -350,22 +360,14 @@ def _warm_up_states() -> None:
                     np.zeros(1), np.zeros(1))
 
 
-_COMPILED = False
-
-
 def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_torque: int, n_brake: int,
                            map_knots: bool, progress=None, compile_s: float = 0.0,
                            battery_extremes: bool = True) -> StrategyResult:
     """``solve_dp`` with engine on/off and the vehicle's start model (module docstring)."""
-    global _COMPILED
     start = vehicle.engine.start
     if start is None:  # pragma: no cover - solve_dp dispatches only with a start model
         raise UserError("DP with engine states needs a start model")
-    if not _COMPILED:
-        t0 = time.perf_counter()
-        _warm_up_states()
-        _COMPILED = True
-        compile_s += time.perf_counter() - t0
+    compile_s += _warm_up_states()
     bat = vehicle.battery
     lo, hi = (float(v) for v in bat.soe_limits)
     dt = np.ascontiguousarray(demand.dt_s, dtype=float)

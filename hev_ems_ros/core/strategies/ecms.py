@@ -330,22 +330,14 @@ def solve_ecms(vehicle: Vehicle, demand, soe0: float = 0.5, engine_onoff: bool =
     return StrategyResult(method="ecms", controls=controls, cpu_s=cpu, engine_onoff=engine_onoff, info=info)
 
 
-_COMPILED = False
-
-
-def warm_up() -> float:
-    """Compile (or load from numba's cache) the forward kernel on a toy problem."""
-    global _COMPILED
-    if _COMPILED:
-        return 0.0
-    t0 = time.perf_counter()
+@bk.compile_once
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the forward kernel on a toy problem (once per process)."""
     tab = np.array([0.0, 1.0])
     ext = bk.no_extremes(1).args()
     _ecms_run(1.0, 1.0, 1, 0.5, np.zeros((1, 2)), np.zeros((1, 2)), np.array([1], np.int64), np.ones(1), tab, tab + 1,
               tab + 1, tab + 1, 0.0, 10.0, 0.0, 1.0, 1.0, 42600.0, False, ext, np.zeros(1, np.int64), np.zeros(1),
               np.zeros(1), np.zeros(1))
-    _COMPILED = True
-    return time.perf_counter() - t0
 
 
 __all__ = ["DEFAULT_N_BRAKE", "DEFAULT_N_TORQUE", "solve_ecms"]

@@ -377,17 +377,9 @@ def self_start_fuel(rule: StartRule, on: np.ndarray) -> float:
     return float(np.count_nonzero(engine_starts(on))) * rule.start.fuel_g
 
 
-_COMPILED = False
-
-
-def warm_up() -> float:
-    """Compile (or load from numba's cache) the kernels on a toy problem; returns the seconds spent."""
-    global _COMPILED
-    if _COMPILED:
-        return 0.0
-    import time
-
-    t0 = time.perf_counter()
+@bk.compile_once
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels on a toy problem (once per process)."""
     tab = np.array([0.0, 1.0])
     x = bk.no_extremes(1).args()
     one, cnt, z = np.zeros((1, 2)), np.array([1], np.int64), np.zeros(1)
@@ -397,8 +389,6 @@ def warm_up() -> float:
     _forced_run(1.0, 1.0, 1, 0.5, np.zeros(1, np.bool_), *common, np.zeros(1, np.int64), np.zeros(1), np.zeros(1),
                 np.zeros(1), np.zeros(1, np.bool_))
     viterbi_onoff(np.zeros(2), np.zeros(2), np.ones(2), 1, 1)
-    _COMPILED = True
-    return time.perf_counter() - t0
 
 
 __all__ = ["INFEASIBLE_G", "REFERENCE_PASSES", "StartRule", "warm_up"]

@@ -30,7 +30,7 @@ from ..plant import Controls, engine_starts
 from ..vehicle.model import EngineStart, Vehicle
 from . import rule
 from .base import StrategyResult
-from .battery_kernels import njit
+from .battery_kernels import compile_once, njit
 from .dp_engine import run_steps
 from .pmp import (
     PmpSteps,
@@ -240,19 +240,11 @@ def _clip_engine_on(st: PmpSteps, vehicle: Vehicle, demand, s: float, on: np.nda
     return (seq, ti, te, tb), soe
 
 
-_COMPILED = False
-
-
-def _warm_up() -> float:
-    """Compile (or load from numba's cache) the Viterbi once per process; returns the seconds spent
-    (``info['compile_s']``, kept out of ``cpu_s`` as for the DP)."""
-    global _COMPILED
-    if _COMPILED:
-        return 0.0
-    t0 = time.perf_counter()
+@compile_once
+def _warm_up() -> None:
+    """Compile (or load from numba's cache) the Viterbi once per process (``info['compile_s']``, kept out of
+    ``cpu_s`` as for the DP)."""
     viterbi_onoff(np.zeros(2), np.zeros(2), np.ones(2), 1, 1)
-    _COMPILED = True
-    return time.perf_counter() - t0
 
 
 def solve_pmp_starts(vehicle: Vehicle, demand, soe0: float, model: ConvexModel, fit_s: float, target: float,

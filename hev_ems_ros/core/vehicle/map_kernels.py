@@ -16,6 +16,10 @@ rounding (np.interp evaluates slope (x - x0) + y0: the last bit can differ):
 """
 from __future__ import annotations
 
+import functools
+import time
+from collections.abc import Callable
+
 import numba
 import numpy as np
 
@@ -23,6 +27,25 @@ import numpy as np
 def njit(*args, **kw):
     """``numba.njit`` with the on-disk cache (compiled once per machine, loaded afterwards)."""
     return numba.njit(*args, cache=True, **kw)
+
+
+def compile_once(fn: Callable[[], object]) -> Callable[[], float]:
+    """A warm-up (``fn`` calls a module's kernels on a toy problem, so that numba compiles them or loads them from
+    its cache) run once per process: the wrapper returns the seconds it spent, 0.0 on every later call. The DP and
+    ECMS report that time as ``compile_s``, outside ``cpu_s``."""
+    done = False
+
+    @functools.wraps(fn)
+    def warm_up() -> float:
+        nonlocal done
+        if done:
+            return 0.0
+        t0 = time.perf_counter()
+        fn()
+        done = True
+        return time.perf_counter() - t0
+
+    return warm_up
 
 
 @njit(inline="always")
