@@ -54,8 +54,6 @@ hev_ems:
     stop_cost_factor: 0.75
     # stop_cost_factor while the vehicle brakes (a braking phase usually leads to low demand or a stop) [0.0, 100.0]
     braking_stop_cost_factor: 0.25
-    # learn the stop threshold (instead of stop_cost_factor) from the episodes where the engine off was the better state: their gain, and whether the vehicle stood in them (start_governor.py); the value is the price of a start a stop makes necessary, x the start cost (0: off) [0.0, 100.0]
-    learned_stop: 0.0
     # no stop while braking at a speed whose road load (at stop_reserve_accel_mps2) pure electric cannot give at this step (machine and battery limits): the engine would be forced on when the braking ends
     braking_stop_needs_cruise: true
     # no stop while pure electric (machine and battery limits) gives less than (1 + this) times the shaft torque that holds the current speed (accelerating at stop_reserve_accel_mps2; both 0: no such check) [0.0, 100.0]

@@ -389,38 +389,6 @@ def test_governor_starts_when_the_lost_hamiltonian_reaches_the_start_cost(vehicl
     assert [g6.switch_step(0.0, 1e9, True, s, 1.0) for _ in range(3)] == [False, False, True]
 
 
-def test_governor_learns_the_stop_threshold_from_the_episodes(vehicle):
-    """``learned_stop``: three episodes (off better throughout) of gain 0.32 C without a standstill and three of 5 C
-    with one. With a restart price of 2 C a threshold b <= 0.32 costs 3 (b + 2) + 3 b, any b > 0.32 costs 3 x 0.32
-    + 3 b: the least is the first grid value above 0.32, 0.35. Then a stop takes 0.35 C instead of 1 C."""
-    st = EngineStart(fuel_g=0.1, electric_energy_j=1000.0, min_on_s=3.0, min_off_s=2.0)
-    veh = _with_start(vehicle, st)
-    g = _governor(veh, learned_stop=2.0)
-    s = 2.0
-    c = g.start_cost_j(s)
-    assert g.stop_factor == 1.0  # stop_cost_factor until MIN_EPISODES episodes are known
-    g.set_state(False, 100.0)
-    for gain_c, steps, standstill in [(0.08, 4, False), (1.0, 5, True)] * 3:
-        for _ in range(steps):
-            assert g.switch_step(gain_c * c, 0.0, True, s, 1.0, standstill=standstill) is False
-        assert g.switch_step(0.0, 1.0, True, s, 1.0) is False  # on better by 1 W: the episode ends
-    assert g.stop_factor == pytest.approx(0.35)
-    g.set_state(True, 10.0)
-    assert [g.switch_step(0.1 * c, 0.0, True, s, 1.0) for _ in range(4)] == [True, True, True, False]
-    # only non-stop episodes: every b above their gain costs the same, the largest is kept (fewest starts)
-    g2 = _governor(veh, learned_stop=2.0)
-    g2.set_state(False, 100.0)
-    for _ in range(4):
-        for _ in range(4):
-            g2.switch_step(0.08 * c, 0.0, True, s, 1.0)
-        g2.switch_step(0.0, 1.0, True, s, 1.0)
-    assert g2.stop_factor == pytest.approx(2.0)
-    # off (the default): stop_cost_factor, whatever the episodes
-    g3 = _governor(veh)
-    g3.set_state(True, 10.0)
-    assert [g3.switch_step(0.1 * c, 0.0, True, s, 1.0) for _ in range(10)] == [True] * 9 + [False]
-
-
 def test_governor_amortised_start_and_run_lengths(vehicle):
     """Amortised start: (H_off - H_on) x the expected on-run >= f C starts at once; the expected runs are
     moving averages of the runs so far (prior 10 s, weight 0.25), by hand."""

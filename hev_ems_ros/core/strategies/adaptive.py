@@ -155,10 +155,6 @@ PARAMETERS: dict[str, ParamSpec] = {
                                         "times the start cost"), (0.0, 100.0)),
     "braking_stop_cost_factor": ParamSpec(0.25, ("stop_cost_factor while the vehicle brakes (a braking phase usually "
                                                 "leads to low demand or a stop)"), (0.0, 100.0)),
-    "learned_stop": ParamSpec(0.0, ("learn the stop threshold (instead of stop_cost_factor) from the episodes "
-                                     "where the engine off was the better state: their gain, and whether the "
-                                     "vehicle stood in them (start_governor.py); the value is the price of a "
-                                     "start a stop makes necessary, x the start cost (0: off)"), (0.0, 100.0)),
     "braking_stop_needs_cruise": ParamSpec(True, ("no stop while braking at a speed whose road load (at "
                                                    "stop_reserve_accel_mps2) pure electric cannot give at this step "
                                                    "(machine and battery limits): the engine would be forced on when "
@@ -504,8 +500,7 @@ class OnlineEms:
                                     float(p["braking_stop_cost_factor"]), bool(p["stop_at_standstill"]),
                                     float(p["stop_headroom"]), float(p["stop_reserve_accel_mps2"]),
                                     float(p["amortised_start_factor"]), float(p["expected_run_prior_s"]),
-                                    float(p["expected_run_weight"]), bool(p["braking_stop_needs_cruise"]),
-                                    float(p["learned_stop"]))
+                                    float(p["expected_run_weight"]), bool(p["braking_stop_needs_cruise"]))
         if hasattr(self, "integral"):  # keep the integral inside the (possibly new) bounds
             span = self.s_max - self.s_min
             self.integral = min(max(self.integral, -span), span)

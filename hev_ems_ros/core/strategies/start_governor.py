@@ -23,10 +23,6 @@ causal rule can guarantee (it never pays more than twice what hindsight would fo
   (a hard acceleration) starts the engine at once instead of after the accumulator has filled, a
   marginal one still has to accumulate. (The same for stops, with the expected off-run, was measured
   and not adopted: docs/ONLINE_EMS.md.)
-- Optional, off by default (``learned_stop`` > 0; measured, not adopted: docs/ONLINE_EMS.md): the stop
-  threshold learned from the episodes where off was the better state (``_track_episode``), a stop costing
-  nothing more where the vehicle then stood (the engine stops at the standstill anyway) and the restart,
-  ``learned_stop`` x C, where it did not.
 - Min times are hard constraints: after a start the engine stays on ``min_on_s``, after a stop it stays
   off ``min_off_s`` (the off-run before the first start is exempt). The one exception is a demand that
   pure electric cannot meet inside ``min_off_s``: the engine starts (the plant counts the short off-run
@@ -58,18 +54,12 @@ MIN_TIME_TOLERANCE_S = 1e-9
 
 # state vector of the switching rule (float64)
 ST_ON, ST_RUN_S, ST_ACC_J, ST_STARTS, ST_FORCED, ST_RUN_ON_S, ST_RUN_OFF_S = range(7)
-# the learned stop threshold (``learned_stop``): the episode in progress, the threshold, then a ring of episodes
-ST_EP_GAIN, ST_EP_STOP, ST_EP_COUNT, ST_STOP_REL = range(7, 11)
-EPISODES = 24  # episodes remembered (the last ones)
-ST_EP_RING = 11  # EPISODES x (gain / C, standstill seen)
-ST_SIZE = ST_EP_RING + 2 * EPISODES
-STOP_GRID = np.linspace(0.05, 2.0, 40)  # thresholds (x C) the learned stop chooses from
-MIN_EPISODES = 4  # before this many the threshold is stop_cost_factor
+ST_SIZE = 7
 # parameter vector
 (P_START_FACTOR, P_STOP_FACTOR, P_BRAKING_FACTOR, P_STOP_AT_STANDSTILL, P_HEADROOM, P_RESERVE_ACCEL,
  P_START_FUEL_J, P_START_ELECTRIC_J, P_MIN_ON_S, P_MIN_OFF_S, P_HAS_START, P_AMORTISED_START, P_RUN_PRIOR_S,
- P_RUN_WEIGHT, P_BRAKING_CRUISE, P_LEARNED_STOP) = range(16)
-PAR_SIZE = 16
+ P_RUN_WEIGHT, P_BRAKING_CRUISE) = range(15)
+PAR_SIZE = 15
 # road vector: mass kg, rolling force N (m g c_rr), drag coefficient 0.5 rho A c_d (N s^2/m^2), wheel radius m
 R_MASS, R_ROLL, R_DRAG, R_WHEEL = range(4)
 
@@ -91,42 +81,6 @@ def reserve_torque_nm(road, ratios, w, gear, accel_mps2):
 
 
 @_njit
-def _track_episode(out, par, gain_w, standstill, dt_per_cost):
-    """The learned stop threshold (``learned_stop``). An episode is a stretch of steps where the engine off is
-    the better state (H_on > H_off), whatever the engine does: its gain G (the Hamiltonian an engine off for
-    the whole stretch saves, in units of the start cost C) and whether the vehicle stood in it. With a stop
-    threshold b (x C) an episode costs G when G < b (the engine stays on through it), else b, plus C when the
-    vehicle did not stand (a start the engine would not have needed; a standstill stops the engine anyway,
-    so there the start is paid either way). After each episode b is the grid value of least cost over the
-    remembered episodes (ties: the larger)."""
-    if gain_w > 0.0:
-        out[ST_EP_GAIN] += gain_w * dt_per_cost
-        if standstill:
-            out[ST_EP_STOP] = 1.0
-        return
-    if out[ST_EP_GAIN] <= 0.0:
-        return
-    n = int(out[ST_EP_COUNT])
-    slot = ST_EP_RING + 2 * (n % EPISODES)
-    out[slot], out[slot + 1] = out[ST_EP_GAIN], out[ST_EP_STOP]
-    out[ST_EP_GAIN] = out[ST_EP_STOP] = 0.0
-    n += 1
-    out[ST_EP_COUNT] = n
-    if n < MIN_EPISODES:
-        return
-    best_b, best_cost = par[P_STOP_FACTOR], math.inf
-    m = min(n, EPISODES)
-    for b in STOP_GRID:
-        total = 0.0
-        for i in range(m):
-            g = out[ST_EP_RING + 2 * i]
-            total += g if g < b else b + (0.0 if out[ST_EP_RING + 2 * i + 1] != 0.0 else par[P_LEARNED_STOP])
-        if total <= best_cost:
-            best_b, best_cost = b, total
-    out[ST_STOP_REL] = best_b
-
-
-@_njit
 def switch(state, out, par, h_on, h_off, off_ok, cost_j, dt, braking, standstill, ev_max_nm, reserve_nm):
     """The switching rule of the module docstring for one step: reads ``state``, writes the state after this
     step into ``out`` (both ST_SIZE floats), returns the engine state. ``h_on``/``h_off`` the two candidates'
@@ -138,8 +92,6 @@ def switch(state, out, par, h_on, h_off, off_ok, cost_j, dt, braking, standstill
     was_on = state[ST_ON] != 0.0
     run_s = state[ST_RUN_S]
     acc = state[ST_ACC_J]
-    if par[P_LEARNED_STOP] != 0.0 and par[P_HAS_START] != 0.0 and cost_j > 0.0:
-        _track_episode(out, par, (h_on - h_off) if off_ok else -math.inf, standstill, dt / cost_j)
     if par[P_HAS_START] == 0.0:  # no start model: the rule's own choice
         want = not (off_ok and h_on > h_off)
     elif was_on:
@@ -158,9 +110,7 @@ def switch(state, out, par, h_on, h_off, off_ok, cost_j, dt, braking, standstill
             # braking at a speed pure electric cannot hold (the engine is needed again when the braking ends):
             # the cruise factor
             cruise_risk = braking and par[P_BRAKING_CRUISE] != 0.0 and ev_max_nm < reserve_nm
-            stop_factor = (out[ST_STOP_REL] if par[P_LEARNED_STOP] != 0.0 and out[ST_EP_COUNT] >= MIN_EPISODES
-                           else par[P_STOP_FACTOR])
-            factor = par[P_BRAKING_FACTOR] if braking and not cruise_risk else stop_factor
+            factor = par[P_BRAKING_FACTOR] if braking and not cruise_risk else par[P_STOP_FACTOR]
             want = not acc >= factor * cost_j
     else:
         if not off_ok:
@@ -257,7 +207,7 @@ class StartGovernor:
     def configure(self, start_factor: float, stop_factor: float, braking_stop_factor: float,
                   stop_at_standstill: bool, stop_headroom: float, stop_reserve_accel_mps2: float,
                   amortised_start_factor: float, run_prior_s: float, run_weight: float,
-                  braking_cruise_check: bool = False, learned_stop: float = 0.0) -> None:
+                  braking_cruise_check: bool = False) -> None:
         """The switching rule's parameters (the EMS passes its own: ``adaptive.PARAMETERS``, docs/ONLINE_EMS.md)."""
         p = self._par
         p[P_START_FACTOR], p[P_STOP_FACTOR], p[P_BRAKING_FACTOR] = start_factor, stop_factor, braking_stop_factor
@@ -265,7 +215,6 @@ class StartGovernor:
         p[P_HEADROOM], p[P_RESERVE_ACCEL] = stop_headroom, stop_reserve_accel_mps2
         p[P_AMORTISED_START], p[P_RUN_PRIOR_S], p[P_RUN_WEIGHT] = amortised_start_factor, run_prior_s, run_weight
         p[P_BRAKING_CRUISE] = 1.0 if braking_cruise_check else 0.0
-        p[P_LEARNED_STOP] = learned_stop
 
     def reset(self) -> None:
         self._state[:] = 0.0
@@ -291,13 +240,6 @@ class StartGovernor:
     @property
     def starts(self) -> int:
         return int(self._state[ST_STARTS])
-
-    @property
-    def stop_factor(self) -> float:
-        """The stop threshold in use, x the start cost: ``stop_cost_factor``, or the learned one (``learned_stop``)."""
-        st, p = self._state, self._par
-        return float(st[ST_STOP_REL] if p[P_LEARNED_STOP] != 0.0 and st[ST_EP_COUNT] >= MIN_EPISODES
-                     else p[P_STOP_FACTOR])
 
     @property
     def forced_breaches(self) -> int:
