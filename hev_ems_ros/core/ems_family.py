@@ -282,6 +282,29 @@ def worst_by_cycle(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
+TUNING_ASIDE = ("min_times",)  # the tuning criterion leaves these misses aside (docs/ONLINE_EMS.md "Tuning")
+
+
+def score(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The tuning criterion of a set of rows (docs/ONLINE_EMS.md "Tuning"): ``met``, the rows meeting every target
+    except ``TUNING_ASIDE`` (min-time breaches: the plant counts the forced ones too), then the worst gap, then the
+    mean gap (``score_key`` orders by these); also the rows meeting every target, the gap and final-SoE targets."""
+    ok = [r for r in rows if "error" not in r]
+    gaps = [float(r["gap_pct"]) for r in ok]
+    return {"runs": len(rows), "errors": len(rows) - len(ok),
+            "met": sum(1 for r in ok if not set(r["missed"]) - set(TUNING_ASIDE)),
+            "every": sum(1 for r in ok if not r["missed"]),
+            "gap_ok": sum(1 for r in ok if "gap" not in r["missed"]),
+            "soe_ok": sum(1 for r in ok if "soe_final" not in r["missed"]),
+            "worst_gap_pct": max(gaps) if gaps else float("nan"),
+            "mean_gap_pct": float(np.mean(gaps)) if gaps else float("nan")}
+
+
+def score_key(s: dict[str, Any]) -> tuple[float, float, float]:
+    """Sort key of ``score``: more rows met first, then the lower worst gap, then the lower mean gap."""
+    return (-float(s["met"]), s["worst_gap_pct"], s["mean_gap_pct"])
+
+
 def format_rows(rows: list[dict[str, Any]]) -> str:
     lines = ["| vehicle | cycle | gap to DP % | offline PMP % | final SoE | SoE min..max (window) | starts (DP) | "
              "min-time breaches | unmet (DP) | p99 us | missed |", "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -311,7 +334,6 @@ def format_worst(worst: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["FAMILY_SEED", "RANDOM_CYCLE_SEEDS", "TUNING_CYCLES", "ReferenceCache", "cycle_by_name", "engine_starts",
-           "format_rows", "format_worst", "reference", "report_cycles", "row", "safety_row", "split", "table",
-           "test_vehicles",
-           "training_vehicles", "worst_by_cycle"]
+__all__ = ["FAMILY_SEED", "RANDOM_CYCLE_SEEDS", "TUNING_ASIDE", "TUNING_CYCLES", "ReferenceCache", "cycle_by_name",
+           "engine_starts", "format_rows", "format_worst", "reference", "report_cycles", "row", "safety_row", "score",
+           "score_key", "split", "table", "test_vehicles", "training_vehicles", "worst_by_cycle"]
