@@ -106,6 +106,13 @@ def test_param_search_resumes_and_parses_its_space(monkeypatch, tmp_path, capsys
     assert calls[0] == 120.0 and len(calls) == len(lines) == 3  # the defaults, then each distinct draw once
     assert tool.main(argv) == 0 and len(calls) == 3  # all in the file: nothing run again
     assert tool.main(argv + ["--seed", "2"]) == 0 and len(calls) == 3
+    with out.open("a") as fh:  # a write cut off by a crash: skipped with a warning, the rest kept
+        fh.write('{"set": "training", "cyc')
+    capsys.readouterr()
+    assert tool.main(argv) == 0 and len(calls) == 3
+    assert f"{out}:4: skipped" in capsys.readouterr().err
+    assert tool.main(argv[:-1] + ["governed_time_constant_s=140"]) == 0 and len(calls) == 4  # one new sample ...
+    assert len(tool.read_records(out)) == 4  # ... on a line of its own after the cut one
     ev = tmp_path / "ev.jsonl"
     assert tool.main(["--evaluate", str(out), "--top", "1", "--out", str(ev), "--cycles", "udds"]) == 0
     assert calls[-1] == 100.0  # the best sample: met, then the lowest worst gap

@@ -63,6 +63,24 @@ def parse_space(items: list[str]) -> dict[str, tuple[Any, ...]]:
     return out
 
 
+def read_records(path: Path) -> list[dict[str, Any]]:
+    """The scored samples of a JSON-lines file; a line that is not a record (a write cut off by a crash) is skipped
+    with a warning naming the file and line, so the rest is kept."""
+    out = []
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            if not isinstance(rec, dict) or not {"set", "cycles", "fit", "params", "score"} <= set(rec):
+                raise ValueError("not a scored sample")
+        except ValueError as exc:
+            print(f"warning: {path}:{n}: skipped ({exc})", file=sys.stderr)
+            continue
+        out.append(rec)
+    return out
+
+
 def record_key(rec: dict[str, Any]) -> str:
     return json.dumps([rec["set"], rec["cycles"], rec["fit"], sorted(rec["params"].items())], default=str)
 
@@ -88,19 +106,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.evaluate is not None:
             if not args.evaluate.is_file():
                 raise UserError(f"--evaluate {args.evaluate}: no such file")
-            earlier = [json.loads(line) for line in args.evaluate.read_text().splitlines() if line.strip()]
+            earlier = read_records(args.evaluate)
             earlier.sort(key=lambda r: ef.score_key(r["score"]))
             samples = [r["params"] for r in earlier[:args.top]]
         else:
             rng = random.Random(args.seed)
             draws = [{}] + [{k: rng.choice(v) for k, v in space.items()} for _ in range(args.samples)]
             samples = list({json.dumps(d, sort_keys=True): d for d in draws}.values())  # a repeated draw once
-        done = {}
-        if args.out.is_file():
-            for line in args.out.read_text().splitlines():
-                if line.strip():
-                    rec = json.loads(line)
-                    done[record_key(rec)] = rec
+        done = {record_key(rec): rec for rec in (read_records(args.out) if args.out.is_file() else [])}
         from hev_ems_ros.core.convex_model import fit_named
         from hev_ems_ros.core.strategies.adaptive import OnlineEms
 
@@ -123,8 +136,9 @@ def main(argv: list[str] | None = None) -> int:
             rec.update(score=ef.score(rows), seconds=time.perf_counter() - t0,
                        rows=[{k: r.get(k) for k in ("vehicle", "cycle", "gap_pct", "soe_final", "starts", "dp_starts",
                                                     "min_time_violations", "missed", "error")} for r in rows])
-            with args.out.open("a") as fh:
-                fh.write(json.dumps(rec, default=float) + "\n")
+            cut = args.out.is_file() and args.out.stat().st_size > 0 and not args.out.read_bytes().endswith(b"\n")
+            with args.out.open("a") as fh:  # after a line cut off by a crash, on a line of its own
+                fh.write(("\n" if cut else "") + json.dumps(rec, default=float) + "\n")
             done[key] = rec
             records.append(rec)
             s = rec["score"]
