@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from hev_ems_ros.core.cycles import compute_demand, load_cycle
@@ -149,10 +149,12 @@ def test_the_chosen_split_re_evaluated_by_the_plant_gives_its_fuel_and_battery_p
 
 @SLOW
 @given(_step_strategy())
+@example(("insight", 0.02746944097690287, 0.03125, 1, 0.0, 1.0, False, 0.1))  # a battery-limited extreme at P = 0
 def test_same_candidates_as_the_offline_ecms_table_same_choice(x):
     """Without the refinement and with ecms's grid (101 / 21 points) the compiled rule's candidate set is the
     offline method's (dp.candidate_controls + the battery-limited extremes), so it picks the same split (the
-    extremes' torque to the inversion's tolerance). Trace-miss steps by the best-SoE capability
+    extremes' torque to the inversion's tolerance, ~1e-7 N m, hence their battery power to dP/dT times that: 1 mW
+    covers dP/dT up to 10 kW per N m). Trace-miss steps by the best-SoE capability
     (find_trace_miss) are left out: there the offline rule knows the cycle's reachable SoE, one step does not."""
     name, *_, onoff, dt = x
     v = _vehicle(name)
@@ -164,8 +166,8 @@ def test_same_candidates_as_the_offline_ecms_table_same_choice(x):
     assert r.status != TRACE_MISS
     assert r.engine_on == ref[0]
     got = (r.engine_torque_nm, r.motor_torque_nm, r.brake_torque_nm, r.battery_power_w, r.fuel_g)
-    for a, b in zip(got, ref[1:], strict=True):
-        assert a == pytest.approx(b, rel=1e-6, abs=1e-6)
+    for a, b, tol in zip(got, ref[1:], (1e-6, 1e-6, 1e-6, 1e-3, 1e-6), strict=True):  # N m, N m, N m, W, g
+        assert a == pytest.approx(b, rel=1e-6, abs=tol)
     if np.isfinite(r.hamiltonian_g):
         assert r.hamiltonian_g == pytest.approx(h_ref, rel=1e-9, abs=1e-9)
 
