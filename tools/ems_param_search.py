@@ -81,8 +81,13 @@ def read_records(path: Path) -> list[dict[str, Any]]:
     return out
 
 
+def params_key(params: dict[str, Any]) -> str:
+    """The identity of a sample's parameters (order-free)."""
+    return json.dumps(params, sort_keys=True, default=str)
+
+
 def record_key(rec: dict[str, Any]) -> str:
-    return json.dumps([rec["set"], rec["cycles"], rec["fit"], sorted(rec["params"].items())], default=str)
+    return json.dumps([rec["set"], rec["cycles"], rec["fit"], params_key(rec["params"])])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -112,8 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         else:
             rng = random.Random(args.seed)
             draws = [{}] + [{k: rng.choice(v) for k, v in space.items()} for _ in range(args.samples)]
-            samples = list({json.dumps(d, sort_keys=True): d for d in draws}.values())  # a repeated draw once
+            samples = list({params_key(d): d for d in draws}.values())  # a repeated draw once
         done = {record_key(rec): rec for rec in (read_records(args.out) if args.out.is_file() else [])}
+        # a last line cut off by a crash: the first new record goes on a line of its own
+        cut = args.out.is_file() and args.out.stat().st_size > 0 and not args.out.read_bytes().endswith(b"\n")
         from hev_ems_ros.core.convex_model import fit_named
         from hev_ems_ros.core.strategies.adaptive import OnlineEms
 
@@ -129,16 +136,15 @@ def main(argv: list[str] | None = None) -> int:
                 records.append(done[key])
                 continue
             t0 = time.perf_counter()
-            rows = []
-            for v, ems in zip(vehicles, emss):
+            for ems in emss:
                 ems.set_params({**defaults, **params})
-                rows += [ef.row(v, c, None, cache, ems=ems) for c in cycles]
+            rows = ef.rows_of(vehicles, emss, cycles, cache)
             rec.update(score=ef.score(rows), seconds=time.perf_counter() - t0,
                        rows=[{k: r.get(k) for k in ("vehicle", "cycle", "gap_pct", "soe_final", "starts", "dp_starts",
                                                     "min_time_violations", "missed", "error")} for r in rows])
-            cut = args.out.is_file() and args.out.stat().st_size > 0 and not args.out.read_bytes().endswith(b"\n")
-            with args.out.open("a") as fh:  # after a line cut off by a crash, on a line of its own
+            with args.out.open("a") as fh:
                 fh.write(("\n" if cut else "") + json.dumps(rec, default=float) + "\n")
+            cut = False
             done[key] = rec
             records.append(rec)
             s = rec["score"]

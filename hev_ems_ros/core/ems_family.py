@@ -242,10 +242,16 @@ def table(vehicles: list[Vehicle], cycles: list[str], ems_params: dict | None = 
     from .convex_model import fit_named
     from .strategies.adaptive import OnlineEms
 
-    cache = ReferenceCache(cache_path)
+    emss = [OnlineEms(v, "adaptive", ems_params or {}, model=fit_named(v, fit)) for v in vehicles]
+    return rows_of(vehicles, emss, cycles, ReferenceCache(cache_path), ems_params, progress)
+
+
+def rows_of(vehicles: list[Vehicle], emss: list, cycles: list[str], cache: ReferenceCache,
+            ems_params: dict | None = None, progress=None) -> list[dict[str, Any]]:
+    """Rows of ``row`` for every vehicle x cycle with the given EMS of each vehicle (``table``'s loop; a caller that
+    scores many parameter sets keeps its EMSs and cache and changes the parameters with ``set_params``)."""
     rows = []
-    for v in vehicles:
-        ems = OnlineEms(v, "adaptive", ems_params or {}, model=fit_named(v, fit))
+    for v, ems in zip(vehicles, emss, strict=True):
         for c in cycles:
             r = row(v, c, ems_params, cache, ems=ems)
             rows.append(r)
@@ -335,5 +341,5 @@ def format_worst(worst: dict[str, dict[str, Any]]) -> str:
 
 
 __all__ = ["FAMILY_SEED", "RANDOM_CYCLE_SEEDS", "TUNING_ASIDE", "TUNING_CYCLES", "ReferenceCache", "cycle_by_name",
-           "engine_starts", "format_rows", "format_worst", "reference", "report_cycles", "row", "safety_row", "score",
-           "score_key", "split", "table", "test_vehicles", "training_vehicles", "worst_by_cycle"]
+           "engine_starts", "format_rows", "format_worst", "reference", "report_cycles", "row", "rows_of", "safety_row",
+           "score", "score_key", "split", "table", "test_vehicles", "training_vehicles", "worst_by_cycle"]
