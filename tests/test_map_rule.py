@@ -174,9 +174,14 @@ def test_same_candidates_as_the_offline_ecms_table_same_choice(x):
 
 @SLOW
 @given(_step_strategy())
+# two steps where 41 uniform points + the refinement were 5e-5 and 1e-5 worse (H not unimodal in the bracket)
+@example(("insight", 0.04205246044139085, 0.5757452563951675, 5, 0.9245587055811921, 2.14131687352341, False, 0.1))
+@example(("insight", 0.08521280985289234, 0.24099771652829882, 4, 0.014312429881937594, 2.4325196785270333, False,
+          1.0))
 def test_the_online_rule_is_never_worse_than_the_offline_table(x):
-    """The online default (41 uniform points + the golden-section refinement) finds an H no higher than the
-    offline method's 101-point table, within 1e-6 relative."""
+    """The online default (the offline table's 101 uniform points + the golden-section refinement) finds an H no
+    higher than the offline method's 101-point table, within 1e-7 relative (the battery-limited extremes' torque
+    inversion: 3e-8 at most on 58 000 random steps)."""
     name, *_, onoff, dt = x
     v = _vehicle(name)
     w, t, gear, soe, s = _draw(v, x)
@@ -184,7 +189,7 @@ def test_the_online_rule_is_never_worse_than_the_offline_table(x):
     r = _rule(name).step(w, t, gear, dt, soe, s, onoff)
     if miss or not np.isfinite(r.hamiltonian_g):
         return
-    assert r.hamiltonian_g <= h_ref + 1e-6 * abs(h_ref) + 1e-12
+    assert r.hamiltonian_g <= h_ref + 1e-7 * abs(h_ref) + 1e-12
 
 
 def test_map_rule_minimises_the_true_hamiltonian_and_balances(vehicle):

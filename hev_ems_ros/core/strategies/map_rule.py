@@ -15,9 +15,11 @@ over the step's controls on the ORIGINAL maps, within the plant's battery power 
   T_e (T_i = T_dem - k_em T_e) on [max(T_min, (T_dem - T_i,max) / k_em), min(T_max, T_dem / k_em)]: ``n_torque``
   uniform points, the engine-only point T_e = 0, the maps' kinks (the fuel map's torque nodes, the machine map's
   torque nodes), then a golden-section refinement between the two neighbours of the best uniform point
-  (``refine``; kept only where it lowers H: the answer is never worse than the candidate set's). 41 uniform
-  points with the refinement give an H within 1e-6 (relative) of the offline method's 101 points, and lower on
-  most steps (tests/test_map_rule.py);
+  (``refine``; kept only where it lowers H: the answer is never worse than the candidate set's). The 101 uniform
+  points are the offline method's own (``dp.candidate_controls``, ``ecms.DEFAULT_N_TORQUE``), so the answer is
+  never worse than the offline table's and lower on most steps (tests/test_map_rule.py). With 41 points it was up
+  to 5e-5 (relative) worse on 2 of 58 000 random steps (the Insight near idle, H not unimodal in the refined
+  bracket), for 1 us less at the p99 (``DEFAULT_N_TORQUE``);
 * the battery-limited extremes at the measured SoE: the most electric traction the battery gives (P_batt = P_hi),
   the most charge / regeneration it accepts (P_batt = P_lo), the machine torque found by regula falsi on
   the monotone P_e(T_e) (``plant._solve_torque``'s rule: P_batt stays on the feasible side).
@@ -36,7 +38,8 @@ charge-sustaining s on the synthetic trips, ``map_rule_s0``); the nominal s0 is 
 rule decides the engine state itself, and the analytical rule's where the start governor (the analytical
 rule's H_on / H_off) decides it (docs/ONLINE_EMS.md, "The decision rule").
 
-Cost: the kernel 4-5 us at the median, 6.5 us p99 on NEDC's steps (``MapRule.decide``); a whole EMS decision
+Cost: the kernel 5.0-5.4 us at the median, 7.3-7.6 us p99 on WLTC's steps (``MapRule.decide``, 101 points; 3.4-3.6
+and 5.8-6.0 us with 41, 25 Dec 2026); a whole EMS decision
 with it p50 ~18 us, p90 29-32 us, p99 42-47 us (bench/bench_adaptive.py ``--rule map`` at load 2.4, docs/
 ONLINE_EMS.md "Decision time"), 10-12 us above the analytical rule on engine-on traction steps (whose
 decision, supplying the limits and, with a start model, the engine state, runs first). The numpy one-step
@@ -56,8 +59,9 @@ from ..vehicle.map_kernels import grid_row_into, interp1, lerp_axis, njit
 from ..vehicle.model import Vehicle
 from . import battery_kernels as bk
 from .ecms import DEFAULT_N_BRAKE, _chem
+from .ecms import DEFAULT_N_TORQUE as ECMS_N_TORQUE  # the offline table's uniform points
 
-DEFAULT_N_TORQUE = 41  # uniform hybrid points; with the refinement H is within 1e-6 of ecms's 101 points (tests)
+DEFAULT_N_TORQUE = ECMS_N_TORQUE  # uniform hybrid points: the offline table's, so never worse than it (tests)
 GOLDEN_ITERATIONS = 24  # golden-section steps of the refinement (the bracket shrinks to 0.618^24 ~ 1e-5 of it)
 INVERT_TOL_NM = 1e-12  # the extremes' machine torque: relative bracket width, or ...
 INVERT_TOL_W = 1e-6  # ... P_batt this close to the battery's limit (on the feasible side), as bk._ext_invert
