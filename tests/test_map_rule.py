@@ -14,7 +14,13 @@ from hev_ems_ros.core.cycles import compute_demand, load_cycle
 from hev_ems_ros.core.errors import UserError
 from hev_ems_ros.core.plant import BATTERY_LIMIT, SOE_LIMIT, Plant, battery_current_a
 from hev_ems_ros.core.strategies import dp
-from hev_ems_ros.core.strategies.adaptive import PARAMETERS, OnlineEms, validate_params
+from hev_ems_ros.core.strategies.adaptive import (
+    PARAMETERS,
+    OnlineEms,
+    governed_sensitivity,
+    synthetic_trips,
+    validate_params,
+)
 from hev_ems_ros.core.strategies.ecms import ecms_step
 from hev_ems_ros.core.strategies.map_rule import FOUND, NEAREST, TRACE_MISS, MapRule
 from hev_ems_ros.core.trace_miss import find_trace_miss
@@ -247,6 +253,51 @@ def test_online_map_rule_runs_a_cycle_through_the_adaptive_loop(vehicle):
         soe = out.soe
     with pytest.raises(UserError, match="rule: must be one of"):
         ems.set_params({"rule": "nope"})
+
+
+def _governed_mean_power_w(v, params: dict, s: float) -> float:
+    """Mean plant battery power of the EMS in mode fixed at ``s`` over the synthetic trips, SoE held at the middle
+    of the window (the test's own loop, for ``governed_sensitivity``)."""
+    ems = OnlineEms(v, "fixed", {**params, "s_fixed": s})
+    lo, hi = v.battery.soe_limits
+    soe = 0.5 * (lo + hi)
+    ems.reset(soe)
+    d = compute_demand(synthetic_trips(v), v)
+    plant = Plant(v)
+    was_on, energy = False, 0.0
+    for k in range(d.steps):
+        args = (float(d.shaft_speed_radps[k]), float(d.shaft_torque_nm[k]), int(d.gear[k]))
+        dec = ems.decide(k, float(d.dt_s[k]), *args, soe, float(d.speed_mps[k]))
+        out = plant.step_values(*args, float(d.dt_s[k]), soe, dec.engine_on, dec.engine_torque_nm,
+                                dec.motor_torque_nm, dec.brake_torque_nm, engine_was_on=was_on)
+        was_on = bool(out.engine_on)
+        energy += out.battery_power_w * float(d.dt_s[k])
+    return energy / float(np.sum(d.dt_s))
+
+
+@pytest.mark.slow
+def test_map_rule_loop_gain_is_the_sensitivity_of_the_governed_ems(vehicle):
+    """With the start governor the map rule's loop gain is E_max / (G tau) with G the slope of the EMS as it runs
+    (map split, governor's engine state) around its charge-sustaining s on the synthetic trips; computed once per
+    set of split/governor parameters, not for a change of the loop's own parameters, not in mode fixed."""
+    v = vehicle
+    ems = OnlineEms(v, "adaptive", {"rule": "map"})
+    s_star, g = governed_sensitivity(ems)
+    assert ems.map_sensitivity_w == pytest.approx(g)
+    assert ems.kp == pytest.approx(ems.tuning.energy_j / (g * ems.time_constant_s))
+    assert ems.s0 == pytest.approx(ems.tuning.s0)  # the governor's s0 (the analytical rule's)
+    lo, hi = 0.8 * s_star, 1.2 * s_star
+    p_lo, p_hi = _governed_mean_power_w(v, {"rule": "map"}, lo), _governed_mean_power_w(v, {"rule": "map"}, hi)
+    assert p_lo > 0.0 > p_hi  # s* is where the governed EMS is charge-sustaining
+    secant = (p_lo - p_hi) / (hi - lo)
+    assert 0.5 * secant < g < 2.0 * secant
+    n = len(ems._map_cache)
+    ems.set_params({"time_constant_s": 50.0, "regen_anticipation": 0.5})
+    assert len(ems._map_cache) == n and ems.map_sensitivity_w == pytest.approx(g)
+    ems.set_params({"stop_cost_factor": 1.0})
+    assert len(ems._map_cache) == n + 1
+    fixed = OnlineEms(v, "fixed", {"rule": "map"})
+    assert not fixed._map_cache  # no loop, no sensitivity run
 
 
 def test_rule_is_a_declared_ros_parameter_of_the_ems_node(rclpy_context, vehicle):

@@ -31,8 +31,9 @@ Vehicle-derived tuning (``derive_tuning``), no constants that belong to one vehi
 
 Decision rule (``rule``): ``analytical`` (default) the PMP rule above on the convex model; ``map`` the same
 Hamiltonian minimised on the true maps (``map_rule.py``: one step of the ``ecms`` method, compiled), with its
-own sensitivity G (``map_rule_sensitivity_w``, the loop gain E_max / (G tau)) and the same loop; its s0 is the
-analytical rule's where the start governor decides the engine state, else its own (``map_rule_s0``;
+own sensitivity G (the loop gain E_max / (G tau)) and the same loop. Where the start governor decides the engine
+state its s0 is the analytical rule's and G that of the EMS as it runs (``governed_sensitivity``: map split and
+governor on the synthetic trips); else both are the map rule's own (``map_rule_s0``, ``map_rule_sensitivity_w``;
 ``OnlineEms._map_tuning``).
 
 Demand guard (``plant_window.demand_guard``, both rules): an engine-on traction split whose TRUE battery
@@ -58,7 +59,7 @@ import numpy as np
 from ..convex_model import ConvexModel, fit_convex_model
 from ..cycles import Cycle, compute_demand, default_shift_rule, eq5_shaft_torque
 from ..errors import SolverError, UserError
-from ..plant import Controls, ScalarPack
+from ..plant import Controls, Plant, ScalarPack
 from ..vehicle.maps import interp_scalar
 from ..vehicle.model import Vehicle
 from .base import ParamSpec, StrategyResult
@@ -180,6 +181,11 @@ PARAMETERS: dict[str, ParamSpec] = {
 }
 RULES = ("analytical", "map")  # choices of the string parameter "rule"
 CHOICES: dict[str, tuple[str, ...]] = {"rule": RULES}
+# the SoE loop's own parameters: the split at a given s (rule, governor, battery margin) does not depend on them
+LOOP_PARAMETERS = frozenset({
+    "soe_target", "s0", "s_fixed", "time_constant_s", "integral_time_s", "gain_schedule", "governed_gain_schedule",
+    "gain_floor_rel", "s_min_rel", "s_max_rel", "guard_band_soe", "guard_gain", "regen_anticipation",
+    "fallback_charge_rel", "governed_time_constant_s"})
 
 
 def _is_number(v: Any) -> bool:
@@ -341,6 +347,57 @@ def regen_table(vehicle: Vehicle, model: ConvexModel, speeds_kmh=REGEN_SPEEDS_KM
         p = np.where(st.braking, st.p_brake - st.p_aux_w, 0.0)  # the accessories are not the stop's doing
         out.append(max(-float(np.sum(p)) / model.energy_j, 0.0))
     return (0.0, *v_list), tuple(out)
+
+
+GOVERNED_BISECTIONS = 12  # governed_sensitivity: bisection steps for the charge-sustaining s (0.5 .. 1.5 x s0)
+GOVERNED_POINTS = 9  # ... then the slope on this many values of s over it (1 +/- SENSITIVITY_SPAN)
+
+
+def governed_sensitivity(ems: OnlineEms, params: dict | None = None) -> tuple[float, float]:
+    """(s*, G) of the EMS as it runs, with its rule and start governor: the charge-sustaining s* and
+    G = -d mean(P_batt)/ds of a twin of ``ems`` in mode fixed (same vehicle, model, tuning and ``params``) over
+    the synthetic trips on the plant, every step at the middle of the SoE window (no SoE propagation, so that
+    the loop's own SoE does not enter). s* by bisection on 0.5 .. 1.5 x s0 (s0 where the mean power does not
+    change sign there), G the least-squares slope over s* (1 +/- ``SENSITIVITY_SPAN``), floored at 1 % of the
+    charge power there per unit s, as ``map_rule_sensitivity_w``. 21-23 closed runs of the trips: 1-3 s."""
+    vehicle = ems.vehicle
+    twin = OnlineEms(vehicle, "fixed", dict(params or ems.params), model=ems.model, tuning=ems.tuning)
+    plant = Plant(vehicle)
+    d = compute_demand(synthetic_trips(vehicle), vehicle)
+    w, t, gear, dt, v = (d.shaft_speed_radps.tolist(), d.shaft_torque_nm.tolist(), d.gear.tolist(), d.dt_s.tolist(),
+                         d.speed_mps.tolist())
+    soe = 0.5 * (twin._soe_lo + twin._soe_hi)
+    total_s = float(np.sum(d.dt_s))
+
+    def mean_power_w(s: float) -> float:
+        twin.set_params({"s_fixed": float(s)})
+        twin.reset(soe)
+        was_on, energy = False, 0.0
+        for k in range(len(w)):
+            dec = twin.decide(k, dt[k], w[k], t[k], int(gear[k]), soe, v[k])
+            out = plant.step_values(w[k], t[k], int(gear[k]), dt[k], soe, dec.engine_on, dec.engine_torque_nm,
+                                    dec.motor_torque_nm, dec.brake_torque_nm, engine_was_on=was_on)
+            was_on = bool(out.engine_on)
+            energy += out.battery_power_w * dt[k]
+        return energy / total_s
+
+    s0 = twin.s0
+    lo, hi = 0.5 * s0, 1.5 * s0
+    s_star = s0
+    if mean_power_w(lo) > 0.0 > mean_power_w(hi):
+        for _ in range(GOVERNED_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            if mean_power_w(mid) > 0.0:
+                lo = mid
+            else:
+                hi = mid
+        s_star = 0.5 * (lo + hi)
+    s_grid = s_star * np.linspace(1.0 - SENSITIVITY_SPAN, 1.0 + SENSITIVITY_SPAN, GOVERNED_POINTS)
+    p = np.array([mean_power_w(float(x)) for x in s_grid])
+    x = s_grid - s_grid.mean()
+    g = float(-(x @ (p - p.mean())) / (x @ x))
+    p_floor = 0.01 * abs(float(vehicle.battery.power_limits_w(soe)[0]))
+    return float(s_star), max(g, p_floor, 1.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -509,21 +566,38 @@ class OnlineEms:
 
     def _map_tuning(self, governed: bool) -> None:
         """``rule: map``: its rule (``map_rule.MapRule``), s0 and loop sensitivity G (``map_s0``,
-        ``map_sensitivity_w``). With the start governor the ENGINE STATE is the governor's (the analytical rule's
-        H_on / H_off), so s0 is the analytical rule's (``tuning.s0``): the map rule's own charge-sustaining s on
-        the trips (``map_rule_s0``, where it decides the engine state itself) is 2-25 % lower and, fed to the
-        governor, leaves the engine off too long (training set: final SoE 0.34-0.45 on five of 24 runs).
-        G is the map rule's own (``map_rule_sensitivity_w``) around its own trips s0, where its battery power
-        still answers to s (around the analytical s0 it sits at the charge limit on some small NiMH packs:
-        G 0.06-0.15 x the analytical rule's, a 7-16 x gain, measured +1 % fuel there)."""
+        ``map_sensitivity_w``).
+
+        With the start governor the ENGINE STATE is the governor's (the analytical rule's H_on / H_off), so s0 is
+        the analytical rule's (``tuning.s0``): the map rule's own charge-sustaining s on the trips (``map_rule_s0``,
+        where it decides the engine state itself) is 2-25 % lower and, fed to the governor, leaves the engine off
+        too long (training set: final SoE 0.34-0.45 on five of 24 runs). G is then the one of the EMS as it runs,
+        the map split with the governor's engine state (``governed_sensitivity``, mode adaptive only: the other
+        modes have no loop); the map rule alone (``map_rule_sensitivity_w``) reacts less to s on some vehicles
+        (0.5 x on family_11_12: twice the gain, more starts; docs/ONLINE_EMS.md, "The decision rule").
+
+        Without the governor s0 and G are the map rule's own (``map_rule_s0``, and ``map_rule_sensitivity_w``
+        around it, where its battery power still answers to s: around the analytical s0 it sits at the charge
+        limit on some small NiMH packs, G 0.06-0.15 x the analytical rule's)."""
         from .map_rule import MapRule, map_rule_s0, map_rule_sensitivity_w
 
         if getattr(self, "map_rule", None) is None:
             self.map_rule = MapRule(self.vehicle)
+            self._map_cache: dict[Any, tuple[float, float]] = {}
+        cache = self._map_cache
+        if governed:
+            self.map_s0 = self.tuning.s0
+            self.map_sensitivity_w = self.tuning.sensitivity_w  # no loop in modes fixed and plan
+            if self.mode == "adaptive":
+                key = tuple((k, v) for k, v in sorted(self.params.items()) if k not in LOOP_PARAMETERS)
+                if key not in cache:  # the split and the governor's parameters, not the loop's
+                    cache[key] = governed_sensitivity(self, self.params)
+                self.map_sensitivity_w = cache[key][1]
+            return
+        if "own" not in cache:
             s_own = map_rule_s0(self.vehicle)
-            self._map_own = (s_own, map_rule_sensitivity_w(self.vehicle, self.map_rule, s_own))
-        s_own, self.map_sensitivity_w = self._map_own
-        self.map_s0 = self.tuning.s0 if governed else s_own
+            cache["own"] = (s_own, map_rule_sensitivity_w(self.vehicle, self.map_rule, s_own))
+        self.map_s0, self.map_sensitivity_w = cache["own"]
 
     def reset(self, soe0: float) -> None:
         """Start a run: clear the integral, take the target from ``soe_target`` or ``soe0``."""

@@ -33,10 +33,11 @@ at its limit, or at the battery's); a step where no candidate fits the battery w
 to it (P_batt clipped), as ``ecms.ecms_step`` does.
 
 The equivalence factor comes from the same adaptive loop as the analytical rule (``adaptive.OnlineEms``, its
-``_map_tuning``): the loop's sensitivity G is this rule's own (``map_rule_sensitivity_w``, around its own
-charge-sustaining s on the synthetic trips, ``map_rule_s0``); the nominal s0 is ``map_rule_s0`` where this
-rule decides the engine state itself, and the analytical rule's where the start governor (the analytical
-rule's H_on / H_off) decides it (docs/ONLINE_EMS.md, "The decision rule").
+``_map_tuning``). Where this rule decides the engine state itself, the loop's sensitivity G is this rule's own
+(``map_rule_sensitivity_w``, around its own charge-sustaining s on the synthetic trips, ``map_rule_s0``) and s0 is
+``map_rule_s0``. Where the start governor (the analytical rule's H_on / H_off) decides it, s0 is the analytical
+rule's and G that of the EMS as it runs, this rule's split in the governor's engine state
+(``adaptive.governed_sensitivity``; docs/ONLINE_EMS.md, "The decision rule").
 
 Cost: the kernel 5.0-5.4 us at the median, 7.3-7.6 us p99 on WLTC's steps (``MapRule.decide``, 101 points; 3.4-3.6
 and 5.8-6.0 us with 41, 25 Dec 2026); a whole EMS decision
@@ -45,7 +46,8 @@ ONLINE_EMS.md "Decision time"), 10-12 us above the analytical rule on engine-on 
 decision, supplying the limits and, with a start model, the engine state, runs first). The numpy one-step
 table it replaces took milliseconds. Compiled on first use (``cache=True``): 30-70 s once per machine (measured
 on the loaded 2-CPU machine), 1.7 s to load afterwards; switching a running EMS to ``rule: map`` also derives its
-s0 and G (``map_rule_s0``, ``map_rule_sensitivity_w``: 1-3 s). The offline ``ecms`` method
+s0 and G (``map_rule_s0``, ``map_rule_sensitivity_w``, or with the governor ``governed_sensitivity``: 1-3 s, again
+when a parameter of the split or the governor changes). The offline ``ecms`` method
 keeps its own vectorised candidate table (``dp.candidate_controls`` + ``ecms.ecms_step``, the whole cycle at
 once); tests/test_map_rule.py pins this kernel to it step by step.
 """
