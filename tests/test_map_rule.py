@@ -23,6 +23,8 @@ from hev_ems_ros.core.strategies.adaptive import (
 )
 from hev_ems_ros.core.strategies.ecms import ecms_step
 from hev_ems_ros.core.strategies.map_rule import FOUND, NEAREST, TRACE_MISS, MapRule
+from hev_ems_ros.core.strategies.plant_window import battery_power_window
+from hev_ems_ros.core.strategies.start_governor import StartGovernor
 from hev_ems_ros.core.trace_miss import find_trace_miss
 from hev_ems_ros.core.vehicle import load_vehicle
 from hev_ems_ros.core.vehicle.loader import builtin_vehicle_path
@@ -253,6 +255,52 @@ def test_online_map_rule_runs_a_cycle_through_the_adaptive_loop(vehicle):
         soe = out.soe
     with pytest.raises(UserError, match="rule: must be one of"):
         ems.set_params({"rule": "nope"})
+
+
+@pytest.mark.slow
+def test_map_rule_governor_switches_on_the_map_exact_hamiltonians():
+    """``rule: map`` with the start governor: on every traction step the engine state is the governor's switching
+    rule (``StartGovernor.switch_step``) on the map-exact Hamiltonians, recomputed here from the map rule with the
+    engine on and pure electric on the plant's machine map and battery (not on the convex model's ones, which
+    differ: the Insight's fuel fit). A shadow governor takes the EMS's state before each step."""
+    v = _vehicle("insight")
+    d = compute_demand(load_cycle("nedc"), v)
+    ems = OnlineEms(v, "adaptive", {"rule": "map"})
+    ems.reset(0.5)
+    gov, plant = ems.governor, Plant(v)
+    shadow = StartGovernor(v, ems.rule)
+    shadow.configure(*(ems.params[n] for n in ("start_cost_factor", "stop_cost_factor", "braking_stop_cost_factor",
+                                               "stop_at_standstill", "stop_headroom", "stop_reserve_accel_mps2",
+                                               "amortised_start_factor", "expected_run_prior_s",
+                                               "expected_run_weight", "braking_stop_needs_cruise")))
+    windows: list = []  # the battery power window the EMS gives its map switch (less the margin, maybe tightened)
+    inner = ems._map_switch
+    ems._map_switch = lambda *a: (windows.append(a[6]), inner(*a))[1]
+    k, lhv, bat = v.machine.speed_ratio_to_engine, v.engine.fuel_lhv_j_per_g, v.battery
+    soe, was_on, checked, differs = 0.5, False, 0, 0
+    for i in range(d.steps):
+        w, t, gear, dt = (float(d.shaft_speed_radps[i]), float(d.shaft_torque_nm[i]), int(d.gear[i]),
+                          float(d.dt_s[i]))
+        shadow._state[:] = gov._state
+        windows.clear()
+        dec = ems.decide(i, dt, w, t, gear, soe, float(d.speed_mps[i]))
+        if t > 0.0 and w > 0.0 and gear > 0:
+            s = dec.equivalence_factor
+            h_on = ems.map_rule.step(w, t, gear, dt, soe, s, False).hamiltonian_g * lhv / dt
+            p_lo, p_hi = windows[-1]
+            assert p_hi <= battery_power_window(ems._pack, soe, dt, ems.margin).p_hi_w + 1e-9
+            te = t / k
+            p_off = float(v.machine.electric_power_w(k * w, te)) + v.accessory_power_w
+            off_ok = te <= float(v.machine.max_torque_nm(k * w)) and p_lo <= p_off <= p_hi
+            h_off = s * float(bat.ocv_v(soe)) * float(battery_current_a(bat, soe, p_off)) if off_ok else np.inf
+            if off_ok and dec.engine_on != (h_on < h_off):
+                differs += 1  # the switching rule (start cost, min times) overrides the plain comparison
+            assert dec.engine_on == shadow.switch_step(h_on, h_off, off_ok, s, dt), i
+            checked += 1
+        out = plant.step_values(w, t, gear, dt, soe, dec.engine_on, dec.engine_torque_nm, dec.motor_torque_nm,
+                                dec.brake_torque_nm, engine_was_on=was_on)
+        was_on, soe = bool(out.engine_on), out.soe
+    assert checked > 500 and differs > 0
 
 
 def _governed_mean_power_w(v, params: dict, s: float) -> float:

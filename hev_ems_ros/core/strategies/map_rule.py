@@ -35,9 +35,10 @@ to it (P_batt clipped), as ``ecms.ecms_step`` does.
 The equivalence factor comes from the same adaptive loop as the analytical rule (``adaptive.OnlineEms``, its
 ``_map_tuning``). Where this rule decides the engine state itself, the loop's sensitivity G is this rule's own
 (``map_rule_sensitivity_w``, around its own charge-sustaining s on the synthetic trips, ``map_rule_s0``) and s0 is
-``map_rule_s0``. Where the start governor (the analytical rule's H_on / H_off) decides it, s0 is the analytical
-rule's and G that of the EMS as it runs, this rule's split in the governor's engine state
-(``adaptive.governed_sensitivity``; docs/ONLINE_EMS.md, "The decision rule").
+``map_rule_s0``. Where the start governor decides it, the governor switches a traction step on this rule's
+Hamiltonians (H_on this rule with the engine on, H_off pure electric on the true maps: ``adaptive.OnlineEms.
+_map_switch``), s0 is the analytical rule's and G that of the EMS as it runs (``adaptive.governed_sensitivity``;
+docs/ONLINE_EMS.md, "The decision rule").
 
 Cost: the kernel 5.0-5.4 us at the median, 7.3-7.6 us p99 on WLTC's steps (``MapRule.decide``, 101 points; 3.4-3.6
 and 5.8-6.0 us with 41, 25 Dec 2026); a whole EMS decision

@@ -275,12 +275,18 @@ class StartGovernor:
         """Make the state of the last ``decide`` the present one."""
         self._state, self._out = self._out, self._state
 
+    def decide_switch(self, h_on: float, h_off: float, off_ok: bool, s: float, dt: float, braking: bool = False,
+                      standstill: bool = False, ev_max_nm: float = math.inf, reserve_nm: float = 0.0) -> bool:
+        """``switch`` on given Hamiltonians (W), e.g. ``rule: map``'s map-exact ones, from the present state; the
+        state it leads to is pending (``accept``), as after ``decide`` (whose pending state it replaces)."""
+        return bool(switch(self._state, self._out, self._par, float(h_on), float(h_off), bool(off_ok),
+                           self.start_cost_j(s), float(dt), bool(braking), bool(standstill), float(ev_max_nm),
+                           float(reserve_nm)))
+
     def switch_step(self, h_on: float, h_off: float, off_ok: bool, s: float, dt: float, braking: bool = False,
                     standstill: bool = False, ev_max_nm: float = math.inf, reserve_nm: float = 0.0) -> bool:
-        """``switch`` on given Hamiltonians (W) and accepted at once: the rule alone, for tests and tools."""
-        on = bool(switch(self._state, self._out, self._par, float(h_on), float(h_off), bool(off_ok),
-                         self.start_cost_j(s), float(dt), bool(braking), bool(standstill), float(ev_max_nm),
-                         float(reserve_nm)))
+        """``decide_switch`` accepted at once: the rule alone, for tests and tools."""
+        on = self.decide_switch(h_on, h_off, off_ok, s, dt, braking, standstill, ev_max_nm, reserve_nm)
         self.accept()
         return on
 
