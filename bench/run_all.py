@@ -18,12 +18,15 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-# name -> extra arguments (kept short enough for the whole set to take a few minutes)
+# name -> extra arguments (kept short enough for the whole set to take a few minutes); the script is
+# bench_<name>.py, or bench_<script>.py for a name given as "<script>:<variant>"
 BENCHES = {
     "pmp": ["--cycle", "nedc"],
     "convex": ["--cycles", "nedc", "wltc_class3b"],
     "dp": ["--cycles", "nedc,wltc_class3b", "--grid"],
     "adaptive": [],
+    "adaptive:map": ["--rule", "map"],
+    "adaptive:map_per_step_min": ["--rule", "map", "--per-step-min"],
     "loop": [],
     "long_run": [],
     "sweep": [],
@@ -32,7 +35,8 @@ BENCHES = {
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", default=None, help="comma list of benchmarks (default: all present)")
+    ap.add_argument("--only", default=None, help="comma list of benchmark names (default: all present): "
+                    + ", ".join(BENCHES))
     ap.add_argument("--out", type=Path, default=HERE / "RESULTS.md")
     args = ap.parse_args(argv)
     names = args.only.split(",") if args.only else list(BENCHES)
@@ -46,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
              "The machine may be shared: figures are medians or best-of as each script says.", ""]
     status = 0
     for name in names:
-        script = HERE / f"bench_{name}.py"
+        script = HERE / f"bench_{name.split(':')[0]}.py"
         if not script.exists():
             continue
         cmd = [sys.executable, str(script), *BENCHES.get(name, [])]
