@@ -571,13 +571,14 @@ class OnlineEms:
         """``rule: map``: its rule (``map_rule.MapRule``), s0 and loop sensitivity G (``map_s0``,
         ``map_sensitivity_w``).
 
-        With the start governor the ENGINE STATE is the governor's (the analytical rule's H_on / H_off), so s0 is
-        the analytical rule's (``tuning.s0``): the map rule's own charge-sustaining s on the trips (``map_rule_s0``,
-        where it decides the engine state itself) is 2-25 % lower and, fed to the governor, leaves the engine off
-        too long (training set: final SoE 0.34-0.45 on five of 24 runs). G is then the one of the EMS as it runs,
-        the map split with the governor's engine state (``governed_sensitivity``, mode adaptive only: the other
-        modes have no loop); the map rule alone (``map_rule_sensitivity_w``) reacts less to s on some vehicles
-        (0.5 x on family_11_12: twice the gain, more starts; docs/ONLINE_EMS.md, "The decision rule").
+        With the start governor the ENGINE STATE is the governor's (its switching rule, on this rule's Hamiltonians
+        on traction steps: ``_map_switch``), and s0 is the analytical rule's (``tuning.s0``): the map rule's own
+        charge-sustaining s on the trips (``map_rule_s0``, where it decides the engine state itself) is 2-25 % lower
+        and left the engine off too long (training set: final SoE 0.34-0.45 on five of 24 runs), and the governed
+        EMS's own s* on the trips leaves the final SoE at 0.42-0.47 on the default vehicle and the Insight. G is
+        the one of the EMS as it runs (``governed_sensitivity``, mode adaptive only: the other modes have no loop);
+        the map rule alone (``map_rule_sensitivity_w``) reacts less to s on some vehicles (0.48 x on family_11_12:
+        twice the gain, more starts; docs/ONLINE_EMS.md, "The decision rule").
 
         Without the governor s0 and G are the map rule's own (``map_rule_s0``, and ``map_rule_sensitivity_w``
         around it, where its battery power still answers to s: around the analytical s0 it sits at the charge
