@@ -303,6 +303,33 @@ def test_map_rule_governor_switches_on_the_map_exact_hamiltonians():
     assert checked > 500 and differs > 0
 
 
+def _traction_stops(v, params: dict, steps: int = 600) -> int:
+    """Engine on -> off switches on traction steps while moving, in a closed-loop NEDC run of the EMS."""
+    d = compute_demand(load_cycle("nedc"), v)
+    ems = OnlineEms(v, "adaptive", params)
+    ems.reset(0.5)
+    plant = Plant(v)
+    soe, was_on, stops = 0.5, False, 0
+    for i in range(steps):
+        w, t, gear, dt = (float(d.shaft_speed_radps[i]), float(d.shaft_torque_nm[i]), int(d.gear[i]),
+                          float(d.dt_s[i]))
+        dec = ems.decide(i, dt, w, t, gear, soe, float(d.speed_mps[i]))
+        out = plant.step_values(w, t, gear, dt, soe, dec.engine_on, dec.engine_torque_nm, dec.motor_torque_nm,
+                                dec.brake_torque_nm, engine_was_on=was_on)
+        stops += int(was_on and not out.engine_on and t > 0.0 and w > 0.0)
+        was_on, soe = bool(out.engine_on), out.soe
+    return stops
+
+
+@pytest.mark.slow
+def test_map_switch_keeps_the_stop_reserve():
+    """The map switch passes the stop reserve to the governor (pure electric's most torque on the true maps against
+    the road load): with a reserve no pure-electric drive can give, the engine never stops while driving."""
+    v = _vehicle("insight")
+    assert _traction_stops(v, {"rule": "map"}) > 0
+    assert _traction_stops(v, {"rule": "map", "stop_headroom": 100.0, "stop_reserve_accel_mps2": 1.0}) == 0
+
+
 def _governed_mean_power_w(v, params: dict, s: float) -> float:
     """Mean plant battery power of the EMS in mode fixed at ``s`` over the synthetic trips, SoE held at the middle
     of the window (the test's own loop, for ``governed_sensitivity``)."""
