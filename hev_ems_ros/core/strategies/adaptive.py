@@ -395,10 +395,18 @@ def governed_sensitivity(ems: OnlineEms, params: dict | None = None) -> tuple[fl
         s_star = 0.5 * (lo + hi)
     s_grid = s_star * np.linspace(1.0 - SENSITIVITY_SPAN, 1.0 + SENSITIVITY_SPAN, GOVERNED_POINTS)
     p = np.array([mean_power_w(float(x)) for x in s_grid])
+    return float(s_star), floored_sensitivity_w(s_grid, p, vehicle, soe)
+
+
+def floored_sensitivity_w(s_grid: np.ndarray, mean_power_w: np.ndarray, vehicle: Vehicle, soe: float) -> float:
+    """G = -dP/ds, the least-squares slope of the mean battery power over ``s_grid``, floored at 1 % of the
+    battery's charge power at ``soe`` per unit s (and 1 W): the sensitivity of ``governed_sensitivity`` and
+    ``map_rule.map_rule_sensitivity_w``."""
     x = s_grid - s_grid.mean()
+    p = np.asarray(mean_power_w, dtype=float)
     g = float(-(x @ (p - p.mean())) / (x @ x))
     p_floor = 0.01 * abs(float(vehicle.battery.power_limits_w(soe)[0]))
-    return float(s_star), max(g, p_floor, 1.0)
+    return max(g, p_floor, 1.0)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -62,10 +62,8 @@ import numpy as np
 from ..vehicle.map_kernels import grid_row_into, interp1, lerp_axis, njit
 from ..vehicle.model import Vehicle
 from . import battery_kernels as bk
-from .ecms import DEFAULT_N_BRAKE, _chem
-from .ecms import DEFAULT_N_TORQUE as ECMS_N_TORQUE  # the offline table's uniform points
+from .ecms import DEFAULT_N_BRAKE, DEFAULT_N_TORQUE, _chem  # the offline table's points: never worse than it
 
-DEFAULT_N_TORQUE = ECMS_N_TORQUE  # uniform hybrid points: the offline table's, so never worse than it (tests)
 GOLDEN_ITERATIONS = 24  # golden-section steps of the refinement (the bracket shrinks to 0.618^24 ~ 1e-5 of it)
 INVERT_TOL_NM = 1e-12  # the extremes' machine torque: relative bracket width, or ...
 INVERT_TOL_W = 1e-6  # ... P_batt this close to the battery's limit (on the feasible side), as bk._ext_invert
@@ -496,7 +494,7 @@ def map_rule_sensitivity_w(vehicle: Vehicle, rule: MapRule, s0: float) -> float:
     G the map rule's loop would be slower than designed (its P_batt reacts less to s: 0.84 x on the default
     vehicle, 0.73 x on the Insight, 0.34-0.85 x on the family's training draws)."""
     from ..cycles import compute_demand
-    from .adaptive import SENSITIVITY_POINTS, SENSITIVITY_SPAN, synthetic_trips
+    from .adaptive import SENSITIVITY_POINTS, SENSITIVITY_SPAN, floored_sensitivity_w, synthetic_trips
 
     plain = vehicle.without_start_cost()
     d = compute_demand(synthetic_trips(plain), plain)
@@ -508,11 +506,7 @@ def map_rule_sensitivity_w(vehicle: Vehicle, rule: MapRule, s0: float) -> float:
     for s in s_grid:
         ps = [rule.step(w[k], t[k], int(gear[k]), dt[k], soe, float(s)) for k in range(len(w))]
         mean_p.append(float(np.mean([r.battery_power_w for r in ps if r.status != TRACE_MISS])))
-    x = s_grid - s_grid.mean()
-    p = np.asarray(mean_p)
-    g = float(-(x @ (p - p.mean())) / (x @ x))
-    p_floor = 0.01 * abs(float(plain.battery.power_limits_w(soe)[0]))
-    return max(g, p_floor, 1.0)
+    return floored_sensitivity_w(s_grid, np.asarray(mean_p), plain, soe)
 
 
 __all__ = ["MapRule", "MapSplit", "map_rule_s0", "map_rule_sensitivity_w", "map_step"]
