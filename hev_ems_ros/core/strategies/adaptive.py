@@ -181,6 +181,7 @@ PARAMETERS: dict[str, ParamSpec] = {
                                      "the true maps, the ecms method one step at a time; slower)"), None),
 }
 RULES = ("analytical", "map")  # choices of the string parameter "rule"
+MapOnSplit = tuple[bool, float, float, float, float]  # rule map's split: engine_on, T_i, T_e, T_brake, P_batt
 CHOICES: dict[str, tuple[str, ...]] = {"rule": RULES}
 # the SoE loop's own parameters: the split at a given s (rule, governor, battery margin) does not depend on them
 LOOP_PARAMETERS = frozenset({
@@ -480,7 +481,6 @@ class OnlineEms:
         self._w_max = float(vehicle.engine.max_speed_radps)
         self._wm_max = float(vehicle.machine.max_speed_radps)
         self._lhv = float(vehicle.engine.fuel_lhv_j_per_g)
-        self._map_on: tuple[bool, float, float, float, float] | None = None
         self._soe_lo, self._soe_hi = (float(v) for v in vehicle.battery.soe_limits)
         self._regen_v = [float(v) for v in self.tuning.regen_speeds_mps]
         self._regen_soe = [float(v) for v in self.tuning.regen_soe]
@@ -563,6 +563,7 @@ class OnlineEms:
         self.margin = float(p["battery_margin"])
         self.fallback_rel = float(p["fallback_charge_rel"])
         self.regen_gain = float(p["regen_anticipation"])
+        self._stop_reserve = (float(p["stop_headroom"]), float(p["stop_reserve_accel_mps2"]))
         if self.governor is not None:
             self.governor.configure(float(p["start_cost_factor"]), float(p["stop_cost_factor"]),
                                     float(p["braking_stop_cost_factor"]), bool(p["stop_at_standstill"]),
@@ -698,8 +699,7 @@ class OnlineEms:
             p_fit_off = self.rule.electric_power_fit(w, t / self._k) + self.rule.p_aux
             if p_fit_off > NEAR_LIMIT * p_hi:
                 p_hi = min(p_hi, off_split_window(self.vehicle, w, t, p_fit_off, p_hi))
-        self._map_on = None  # the map rule's engine-on split of this step, where _map_switch made it
-        d = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
+        d, map_on = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
         # the rule's P_e fit may underestimate P_e: near a limit check the true machine map, tighten once if needed
         p_fit = d.battery_power_fit_w
         pl, ph = window.plant_p_lo_w, window.plant_p_hi_w
@@ -708,15 +708,14 @@ class OnlineEms:
             if not pl <= p_true <= ph:
                 err = p_true - p_fit
                 p_lo, p_hi = min(p_lo - min(err, 0.0), 0.0), max(p_hi - max(err, 0.0), 0.0)
-                d = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
+                d, map_on = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
         if governor is not None:
             governor.accept()  # the governor's state after this step (start_governor.py)
         elif gov is not None:
             gov.commit(bool(d.engine_on), dt_s)
         if self.rule_name == "map":  # the map-exact split (map_rule.py); with the governor in its engine state
             if governor is None or d.engine_on:
-                d = self._map_split(d, w, t, gear, dt_s, soe_f, s, self.onoff and governor is None,
-                                    self._map_on if governor is not None else None)
+                d = self._map_split(d, w, t, gear, dt_s, soe_f, s, self.onoff and governor is None, map_on)
             p_lo, p_hi = pl, ph  # the map rule works in the plant's own window (true maps, no fit error)
         guarded = self._guard_demand(d, w, t, dt_s, ph, was_on)
         if guarded is not None:
@@ -726,29 +725,30 @@ class OnlineEms:
                         self._status(w, t, gear, d, p_lo, p_hi))
 
     def _decide_in(self, governor: StartGovernor | None, w: float, t: float, gear: int, s: float,
-                   window: tuple[float, float], dt_s: float, soe: float) -> OneStepDecision:
+                   window: tuple[float, float], dt_s: float, soe: float) -> tuple[OneStepDecision, MapOnSplit | None]:
         """The rule's decision in the battery power ``window``: the governed one (engine state by the start cost and
         the min times) or the plain rule's; with ``rule: map`` the governor switches a traction step on the map-exact
-        Hamiltonians (``_map_switch``)."""
+        Hamiltonians (``_map_switch``), and the map rule's engine-on split it priced comes with it (else None)."""
         if governor is None:
-            return self.rule.decide_step(w, t, gear, s, self.onoff, window)
+            return self.rule.decide_step(w, t, gear, s, self.onoff, window), None
         d = governor.decide(w, t, gear, s, window, dt_s)
         if self.rule_name == "map" and t > 0.0 and w > 0.0 and gear > 0:
-            d = self._map_switch(governor, d, w, t, gear, s, window, dt_s, soe)
-        return d
+            return self._map_switch(governor, d, w, t, gear, s, window, dt_s, soe)
+        return d, None
 
     def _map_switch(self, governor: StartGovernor, d: OneStepDecision, w: float, t: float, gear: int, s: float,
-                    window: tuple[float, float], dt_s: float, soe: float) -> OneStepDecision:
+                    window: tuple[float, float], dt_s: float, soe: float) -> tuple[OneStepDecision, MapOnSplit | None]:
         """``rule: map`` with the start governor, a traction step: the governor's switch (``decide_switch``) on the
         MAP-EXACT Hamiltonians instead of the analytical rule's ones in ``d`` (whose limits are kept): H_on the map
         rule with the engine on (``MapRule.step``), H_off pure electric on the true machine map with the battery
         losses at the measured SoE, as the map rule prices it; pure electric only where the machine gives the
         demand within ``window``. The engine-on split is then the map rule's (``decide``). Braking and standstill
-        steps keep the analytical switch (the same split either way: only the idle fuel differs)."""
+        steps keep the analytical switch (the same split either way: only the idle fuel differs). Returns the
+        decision and the engine-on split (``_map_split``'s, made once)."""
         on = self.map_rule.step(w, t, gear, dt_s, soe, s, False)
         if not math.isfinite(on.hamiltonian_g):
-            return d
-        self._map_on = (on.engine_on, on.engine_torque_nm, on.motor_torque_nm, on.brake_torque_nm, on.battery_power_w)
+            return d, None
+        split = (on.engine_on, on.engine_torque_nm, on.motor_torque_nm, on.brake_torque_nm, on.battery_power_w)
         em, k, p_aux = self.vehicle.machine, self._k, self.rule.p_aux
         w_e, te = k * w, t / k
         te_max = float(em.max_torque.scalar(w_e)) if w_e <= self._wm_max else 0.0
@@ -761,16 +761,16 @@ class OnlineEms:
             i, _ = self._pack.step(soe, p_off, dt_s)
             h_off = s * interp_scalar(self._pack.soc, self._pack.ocv, soe) * i
         ev_max, reserve = math.inf, 0.0  # the stop reserve (start_governor.py), where it is asked for
-        accel = float(self.params["stop_reserve_accel_mps2"])
-        if self.params["stop_headroom"] > 0.0 or accel > 0.0:
+        headroom, accel = self._stop_reserve
+        if headroom > 0.0 or accel > 0.0:
             te_batt = _solve_torque(em.electric_power_w_scalar, w_e, window[1] - p_aux, 0.0, te_max) if te_max > 0 \
                 else 0.0
             ev_max, reserve = k * te_batt, governor.road_load_nm(w, gear, accel)
         h_on = on.hamiltonian_g * self._lhv / dt_s
         if governor.decide_switch(h_on, h_off, off_ok, s, dt_s, ev_max_nm=ev_max, reserve_nm=reserve):
-            return d._replace(engine_on=True)
+            return d._replace(engine_on=True), split
         return d._replace(engine_on=False, engine_torque_nm=0.0, motor_torque_nm=te, brake_torque_nm=0.0,
-                          battery_power_fit_w=p_off)
+                          battery_power_fit_w=p_off), split
 
     def _guard_demand(self, d: OneStepDecision, w: float, t: float, dt_s: float, plant_p_hi: float,
                       was_on: bool) -> OneStepDecision | None:
@@ -790,7 +790,7 @@ class OnlineEms:
         return d._replace(engine_torque_nm=moved[0], motor_torque_nm=moved[1], brake_torque_nm=0.0)
 
     def _map_split(self, d: OneStepDecision, w: float, t: float, gear: int, dt_s: float, soe: float, s: float,
-                   engine_onoff: bool, split: tuple[bool, float, float, float, float] | None = None) -> OneStepDecision:
+                   engine_onoff: bool, split: MapOnSplit | None = None) -> OneStepDecision:
         """``rule: map``: the least-H split on the true maps at s (``MapRule.decide``; ``engine_onoff`` false:
         engine on; ``split``: that split already made for this step) with the limits of the analytical decision
         ``d``; ``d`` itself where the map rule has no candidate."""
