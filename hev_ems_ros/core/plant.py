@@ -46,7 +46,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 
 from .errors import UserError
-from .vehicle.maps import interp_scalar
+from .strategies import battery_kernels as _bk
 from .vehicle.model import Battery, EngineStart, Vehicle
 
 # Flags (bit mask). Bits 0-7 are hev_ems_msgs/PowertrainState.FLAG_* (uint8, same values, pinned by a
@@ -256,36 +256,26 @@ def battery_power_w(battery: Battery, soe: np.ndarray | float, current_a: np.nda
 
 
 class ScalarPack:
-    """The battery rules of ``battery_current_bounds_a`` / Eq. 7 / Eq. 9 for one float at a time."""
+    """The battery rules of ``battery_current_bounds_a`` / Eq. 7 / Eq. 9 for one float at a time: the compiled
+    kernels the DP, ECMS and the map rule use as well (``strategies.battery_kernels.pack_power_bounds`` /
+    ``pack_step``; one implementation, and ~5x faster than Python: the plant's and the online EMS's every step)."""
 
     def __init__(self, battery: Battery) -> None:
         self.soc, self.ocv, self.r_dis, self.r_chg = battery.scalar_tables()
         self.v_min, self.v_max = battery.voltage_min_v, battery.voltage_max_v
         self.lo, self.hi = battery.soe_limits
         self.e_max = battery.energy_j
+        self._tab = np.ascontiguousarray([self.soc, self.ocv, self.r_dis, self.r_chg], dtype=float)
+        self._sc = np.array([self.v_min, self.v_max, self.lo, self.hi, self.e_max], dtype=float)
 
     def power_bounds(self, soe: float, dt: float) -> tuple[float, float, bool, bool]:
         """(P_lo, P_hi, SoE window binds the charge side, SoE window binds the discharge side)."""
-        ocv = interp_scalar(self.soc, self.ocv, soe)
-        r_d = interp_scalar(self.soc, self.r_dis, soe)
-        r_c = interp_scalar(self.soc, self.r_chg, soe)
-        k = self.e_max / (ocv * dt)
-        i_hi_v = min(max((ocv - self.v_min) / r_d, 0.0), ocv / (2.0 * r_d))
-        i_lo_v = min((ocv - self.v_max) / r_c, 0.0)
-        i_hi_s = max((soe - self.lo) * k, 0.0)
-        i_lo_s = min((soe - self.hi) * k, 0.0)
-        i_hi, i_lo = min(i_hi_v, i_hi_s), max(i_lo_v, i_lo_s)
-        return ocv * i_lo - r_c * i_lo * i_lo, ocv * i_hi - r_d * i_hi * i_hi, i_lo_s > i_lo_v, i_hi_s < i_hi_v
+        return _bk.pack_power_bounds(self._tab, self._sc, float(soe), float(dt))
 
     def step(self, soe: float, power_w: float, dt: float) -> tuple[float, float]:
-        """(current, next SoE) for battery power ``power_w`` over ``dt`` (Eq. 7 and 9)."""
-        ocv = interp_scalar(self.soc, self.ocv, soe)
-        r = interp_scalar(self.soc, self.r_dis if power_w > 0 else self.r_chg, soe)
-        i = 2.0 * power_w / (ocv + math.sqrt(max(ocv * ocv - 4.0 * r * power_w, 0.0)))
-        nxt = soe - ocv * i * dt / self.e_max
-        if self.lo - 1e-12 <= nxt <= self.hi + 1e-12:  # rounding at the window's edge
-            nxt = min(max(nxt, self.lo), self.hi)
-        return i, nxt
+        """(current, next SoE) for battery power ``power_w`` over ``dt`` (Eq. 7 and 9; rounding at the window's
+        edge kept inside it)."""
+        return _bk.pack_step(self._tab, self._sc, float(soe), float(power_w), float(dt))
 
 
 def _solve_torque(pe, w_e: float, p_target: float, t_lo: float, t_hi: float, keep_below: bool = True) -> float:

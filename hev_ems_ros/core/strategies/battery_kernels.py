@@ -1,8 +1,9 @@
 """Compiled battery rules shared by the DP, the start-aware DP, ECMS and the map rule (numba).
 
 * ``interp``, ``power_bounds``, ``next_soe``: the battery rules of ``plant.ScalarPack`` (OCV / R tables,
-  the power bounds from the terminal voltage and the SoE window, the next SoE), operation for operation,
-  so that a kernel's trajectory and the plant's agree bitwise.
+  the power bounds from the terminal voltage and the SoE window, the next SoE), one implementation:
+  ``ScalarPack`` itself calls them (``pack_power_bounds``, ``pack_step``), so that a kernel's trajectory and the
+  plant's agree bitwise.
 * The battery-limited candidates (``BatteryExtremes``, ``battery_extremes``, ``limited_candidates``): per step the
   controls at which the battery's own power limits bind at a given SoE, as the plant would saturate
   (docs: ``dp.py``'s module docstring, "Battery-limited extremes").
@@ -28,8 +29,9 @@ from ..vehicle.model import Vehicle
 
 
 @njit(inline="always")
-def power_bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max):
-    """ScalarPack.power_bounds: (P_lo, P_hi)."""
+def _bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max):
+    """(P_lo, P_hi, the SoE window binds the charge side, ... the discharge side): the current limits of the
+    terminal voltage window (and the maximum-power current) and of the SoE window over ``dt``, as powers."""
     k = e_max / (ocv * dt)
     i_hi_v = min(max((ocv - v_min) / r_d, 0.0), ocv / (2.0 * r_d))
     i_lo_v = min((ocv - v_max) / r_c, 0.0)
@@ -37,18 +39,54 @@ def power_bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max):
     i_lo_s = min((soe - hi) * k, 0.0)
     i_hi = min(i_hi_v, i_hi_s)
     i_lo = max(i_lo_v, i_lo_s)
-    return ocv * i_lo - r_c * i_lo * i_lo, ocv * i_hi - r_d * i_hi * i_hi
+    return ocv * i_lo - r_c * i_lo * i_lo, ocv * i_hi - r_d * i_hi * i_hi, i_lo_s > i_lo_v, i_hi_s < i_hi_v
 
 
 @njit(inline="always")
-def next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max):
-    """ScalarPack.step: the next SoE for battery power p."""
+def power_bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max):
+    """ScalarPack.power_bounds: (P_lo, P_hi)."""
+    p_lo, p_hi, _, _ = _bounds(ocv, r_d, r_c, soe, dt, v_min, v_max, lo, hi, e_max)
+    return p_lo, p_hi
+
+
+@njit(inline="always")
+def _current_next(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max):
+    """(current, next SoE) for battery power p (Eq. 7, the root with the smaller |i|, and Eq. 9; rounding at the
+    SoE window's edge kept inside it)."""
     r = r_d if p > 0 else r_c
     i = 2.0 * p / (ocv + math.sqrt(max(ocv * ocv - 4.0 * r * p, 0.0)))
     nxt = soe - ocv * i * dt / e_max
     if lo - 1e-12 <= nxt <= hi + 1e-12:
         nxt = min(max(nxt, lo), hi)
-    return nxt
+    return i, nxt
+
+
+@njit(inline="always")
+def next_soe(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max):
+    """ScalarPack.step: the next SoE for battery power p."""
+    return _current_next(ocv, r_d, r_c, soe, p, dt, lo, hi, e_max)[1]
+
+
+# ``pack_*``: ScalarPack's rules for one float, its tables packed as (tab, sc): tab rows SoC, OCV, R_dis, R_chg;
+# sc = (v_min, v_max, soe_min, soe_max, E_max)
+PACK_VMIN, PACK_VMAX, PACK_LO, PACK_HI, PACK_EMAX = range(5)
+
+
+@njit
+def pack_power_bounds(tab, sc, soe, dt):
+    """``ScalarPack.power_bounds``: (P_lo, P_hi, the SoE window binds the charge side, ... the discharge side)."""
+    ocv = interp(tab[0], tab[1], soe)
+    r_d = interp(tab[0], tab[2], soe)
+    r_c = interp(tab[0], tab[3], soe)
+    return _bounds(ocv, r_d, r_c, soe, dt, sc[PACK_VMIN], sc[PACK_VMAX], sc[PACK_LO], sc[PACK_HI], sc[PACK_EMAX])
+
+
+@njit
+def pack_step(tab, sc, soe, p, dt):
+    """``ScalarPack.step``: (current, next SoE) for battery power ``p`` over ``dt``."""
+    ocv = interp(tab[0], tab[1], soe)
+    r = interp(tab[0], tab[2] if p > 0 else tab[3], soe)
+    return _current_next(ocv, r, r, soe, p, dt, sc[PACK_LO], sc[PACK_HI], sc[PACK_EMAX])
 
 
 @njit(inline="always")
