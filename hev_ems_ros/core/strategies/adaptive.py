@@ -441,6 +441,13 @@ def _fit_error_max_w(vehicle: Vehicle, pmp_rule: ScalarPmpRule) -> float:
     return worst
 
 
+def _with_split(d: OneStepDecision, on: bool, ti: float, te: float, tb: float, p_w: float) -> OneStepDecision:
+    """``d`` with another split (engine state, T_i, T_e, T_brake, its battery power) and the same limits:
+    ``d._replace`` without its cost (~1.5 us; the rule map's traction steps make two)."""
+    return OneStepDecision(on, ti, te, tb, p_w, d.machine_min_torque_nm, d.machine_max_torque_nm,
+                           d.engine_max_torque_nm)
+
+
 def _finite(*values: float) -> bool:
     """All values are finite numbers (int, float, numpy scalars; not strings or None)."""
     try:
@@ -768,9 +775,9 @@ class OnlineEms:
             ev_max, reserve = k * te_batt, governor.road_load_nm(w, gear, accel)
         h_on = on.hamiltonian_g * self._lhv / dt_s
         if governor.decide_switch(h_on, h_off, off_ok, s, dt_s, ev_max_nm=ev_max, reserve_nm=reserve):
-            return d._replace(engine_on=True), split
-        return d._replace(engine_on=False, engine_torque_nm=0.0, motor_torque_nm=te, brake_torque_nm=0.0,
-                          battery_power_fit_w=p_off), split
+            return _with_split(d, True, d.engine_torque_nm, d.motor_torque_nm, d.brake_torque_nm,
+                               d.battery_power_fit_w), split
+        return _with_split(d, False, 0.0, te, 0.0, p_off), split
 
     def _guard_demand(self, d: OneStepDecision, w: float, t: float, dt_s: float, plant_p_hi: float,
                       was_on: bool) -> OneStepDecision | None:
@@ -787,7 +794,7 @@ class OnlineEms:
                              d.machine_min_torque_nm, d.machine_max_torque_nm, plant_p_hi, p_start)
         if moved is None:
             return None
-        return d._replace(engine_torque_nm=moved[0], motor_torque_nm=moved[1], brake_torque_nm=0.0)
+        return _with_split(d, d.engine_on, moved[0], moved[1], 0.0, d.battery_power_fit_w)
 
     def _map_split(self, d: OneStepDecision, w: float, t: float, gear: int, dt_s: float, soe: float, s: float,
                    engine_onoff: bool, split: MapOnSplit | None = None) -> OneStepDecision:
@@ -799,8 +806,7 @@ class OnlineEms:
         if split is None:
             return d
         on, ti, te, tb, p_batt = split
-        return d._replace(engine_on=bool(on), engine_torque_nm=float(ti), motor_torque_nm=float(te),
-                          brake_torque_nm=float(tb), battery_power_fit_w=float(p_batt))
+        return _with_split(d, bool(on), float(ti), float(te), float(tb), float(p_batt))
 
     def _valid(self, dt_s, w, t, gear, soe) -> bool:
         if not _finite(dt_s, w, t, soe) or dt_s <= 0.0 or w < 0.0:
