@@ -321,6 +321,26 @@ def _traction_stops(v, params: dict, steps: int = 600) -> int:
     return stops
 
 
+_LIMIT_EMS: dict[str, OnlineEms] = {}
+
+
+@SLOW
+@given(_step_strategy())
+def test_map_traction_limits_are_the_analytical_decisions(x):
+    """The torque limits the map rule's governed traction path puts into its decision (``rule.limits_one``, without
+    the analytical decision) are those the analytical rule's decision reports at the same step."""
+    from hev_ems_ros.core.strategies.rule import limits_one
+
+    name = x[0] if x[0] != "loss_map" else "default"
+    if name not in _LIMIT_EMS:
+        _LIMIT_EMS[name] = OnlineEms(_vehicle(name))
+    r = _LIMIT_EMS[name].rule
+    w, t, gear, _, s = _draw(_vehicle(name), x)
+    d = r.decide_step(w, abs(t), gear, s, True, (-2e4, 2e4))
+    got = limits_one(r.k, w, gear, r._limit_tables)
+    np.testing.assert_array_equal(got, (d.machine_min_torque_nm, d.machine_max_torque_nm, d.engine_max_torque_nm))
+
+
 @pytest.mark.slow
 def test_map_switch_keeps_the_stop_reserve():
     """The map switch passes the stop reserve to the governor (pure electric's most torque on the true maps against

@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -66,8 +66,11 @@ from ..vehicle.model import Vehicle
 from .base import ParamSpec, StrategyResult
 from .plant_window import battery_power_window, demand_guard, off_split_window, start_power_w
 from .pmp import OneStepDecision, ScalarPmpRule, SoeModel, decide_steps, prepare_steps, solve_equivalence_factor
-from .rule import larger_root
+from .rule import larger_root, limits_one
 from .start_governor import StartGovernor
+
+if TYPE_CHECKING:
+    from .map_rule import MapSplit
 
 MODES = ("adaptive", "fixed", "plan")
 OK, SATURATED, FALLBACK = "OK", "SATURATED", "FALLBACK"
@@ -701,16 +704,21 @@ class OnlineEms:
         p_lo, p_hi = window.p_lo_w, window.p_hi_w
         governor = gov if self.onoff and self.use_governor else None  # start cost and min times
         was_on = gov.engine_on if gov is not None else True  # without a start model no step is a start
-        if governor is not None and t > 0.0 and w > 0.0 and gear > 0:
+        traction = t > 0.0 and w > 0.0 and gear > 0
+        map_native = self.rule_name == "map" and governor is not None and traction
+        if governor is not None and traction:
             # its engine-off test on the fit, made the true map's (plant_window.off_split_window)
             p_fit_off = self.rule.electric_power_fit(w, t / self._k) + self.rule.p_aux
             if p_fit_off > NEAR_LIMIT * p_hi:
                 p_hi = min(p_hi, off_split_window(self.vehicle, w, t, p_fit_off, p_hi))
-        d, map_on = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
+        if map_native and governor is not None:  # rule map, governed, traction: on the true maps (_map_traction)
+            d, map_on = self._map_traction(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
+        else:
+            d, map_on = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
         # the rule's P_e fit may underestimate P_e: near a limit check the true machine map, tighten once if needed
         p_fit = d.battery_power_fit_w
         pl, ph = window.plant_p_lo_w, window.plant_p_hi_w
-        if p_fit > NEAR_LIMIT * ph or p_fit < NEAR_LIMIT * pl:
+        if not map_native and (p_fit > NEAR_LIMIT * ph or p_fit < NEAR_LIMIT * pl):
             p_true = self.vehicle.machine.electric_power_w_scalar(self._k * w, d.motor_torque_nm) + self.rule.p_aux
             if not pl <= p_true <= ph:
                 err = p_true - p_fit
@@ -743,8 +751,24 @@ class OnlineEms:
             return self._map_switch(governor, d, w, t, gear, s, window, dt_s, soe)
         return d, None
 
+    def _map_traction(self, governor: StartGovernor, w: float, t: float, gear: int, s: float,
+                      window: tuple[float, float], dt_s: float,
+                      soe: float) -> tuple[OneStepDecision, MapOnSplit | None]:
+        """``rule: map`` with the start governor, a traction step, on the true maps alone: the map rule's engine-on
+        split and the pure-electric split priced on the maps (``_map_switch``) in the EMS's ``window``, with the
+        torque limits of the analytical rule's decision (``rule.limits_one``) but without that decision. Where the
+        map rule has no engine-on candidate in the battery window, the governed analytical decision (``_decide_in``)."""
+        on = self.map_rule.step(w, t, gear, dt_s, soe, s, False)
+        if not math.isfinite(on.hamiltonian_g):
+            return self._decide_in(governor, w, t, gear, s, window, dt_s, soe)
+        m_lo, m_hi, t_eng = limits_one(self.rule.k, w, gear, self.rule._limit_tables)
+        base = OneStepDecision(True, on.engine_torque_nm, on.motor_torque_nm, on.brake_torque_nm, on.battery_power_w,
+                               m_lo, m_hi, t_eng)
+        return self._map_switch(governor, base, w, t, gear, s, window, dt_s, soe, on)
+
     def _map_switch(self, governor: StartGovernor, d: OneStepDecision, w: float, t: float, gear: int, s: float,
-                    window: tuple[float, float], dt_s: float, soe: float) -> tuple[OneStepDecision, MapOnSplit | None]:
+                    window: tuple[float, float], dt_s: float, soe: float,
+                    on: MapSplit | None = None) -> tuple[OneStepDecision, MapOnSplit | None]:
         """``rule: map`` with the start governor, a traction step: the governor's switch (``decide_switch``) on the
         MAP-EXACT Hamiltonians instead of the analytical rule's ones in ``d`` (whose limits are kept): H_on the map
         rule with the engine on (``MapRule.step``), H_off pure electric on the true machine map with the battery
@@ -752,7 +776,8 @@ class OnlineEms:
         demand within ``window``. The engine-on split is then the map rule's (``decide``). Braking and standstill
         steps keep the analytical switch (the same split either way: only the idle fuel differs). Returns the
         decision and the engine-on split (``_map_split``'s, made once)."""
-        on = self.map_rule.step(w, t, gear, dt_s, soe, s, False)
+        if on is None:
+            on = self.map_rule.step(w, t, gear, dt_s, soe, s, False)
         if not math.isfinite(on.hamiltonian_g):
             return d, None
         split = (on.engine_on, on.engine_torque_nm, on.motor_torque_nm, on.brake_torque_nm, on.battery_power_w)

@@ -449,6 +449,18 @@ def pieces_at_speed(nodes, pieces, w, out):
 
 
 @_njit
+def limits_one(k, w, gear, limits):
+    """(machine min, machine max, engine max) at shaft speed ``w`` as ``prepare_one`` reports them (``torque_limits``'
+    curve values: 0 beyond the machine's max speed, NaN where the engine cannot drive), without the rest of the
+    step (``limits`` as there)."""
+    w_idle, w_max, wm_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves, _ = limits
+    can_drive = gear > 0 and 0.0 < w and w <= w_max
+    m_lo_raw, m_hi_raw, t_eng_raw, _, _, _ = torque_limits(
+        k, w, can_drive, wm_max, w_idle, w_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves)
+    return m_lo_raw, m_hi_raw, t_eng_raw
+
+
+@_njit
 def prepare_one(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_dem, p_lo_w, p_hi_w, p_aux_w, max_iv,
                 limits):
     """The s-independent part of one step from the node tables: the limits (``torque_limits`` with ``limits`` =
