@@ -770,8 +770,8 @@ class OnlineEms:
                     window: tuple[float, float], dt_s: float, soe: float,
                     on: MapSplit | None = None) -> tuple[OneStepDecision, MapOnSplit | None]:
         """``rule: map`` with the start governor, a traction step: the governor's switch (``decide_switch``) on the
-        MAP-EXACT Hamiltonians instead of the analytical rule's ones in ``d`` (whose limits are kept): H_on the map
-        rule with the engine on (``MapRule.step``), H_off pure electric on the true machine map with the battery
+        MAP-EXACT Hamiltonians (``d`` gives the limits; ``on``: the map rule's engine-on split when already made): H_on
+        the map rule with the engine on (``MapRule.step``), H_off pure electric on the true machine map with the battery
         losses at the measured SoE, as the map rule prices it; pure electric only where the machine gives the
         demand within ``window``. The engine-on split is then the map rule's (``decide``). Braking and standstill
         steps keep the analytical switch (the same split either way: only the idle fuel differs). Returns the
