@@ -705,20 +705,21 @@ class OnlineEms:
         governor = gov if self.onoff and self.use_governor else None  # start cost and min times
         was_on = gov.engine_on if gov is not None else True  # without a start model no step is a start
         traction = t > 0.0 and w > 0.0 and gear > 0
-        map_native = self.rule_name == "map" and governor is not None and traction
+        # rule map, governed, a traction step: decided on the true maps (_map_traction)
+        map_governor = governor if self.rule_name == "map" and traction else None
         if governor is not None and traction:
             # its engine-off test on the fit, made the true map's (plant_window.off_split_window)
             p_fit_off = self.rule.electric_power_fit(w, t / self._k) + self.rule.p_aux
             if p_fit_off > NEAR_LIMIT * p_hi:
                 p_hi = min(p_hi, off_split_window(self.vehicle, w, t, p_fit_off, p_hi))
-        if map_native and governor is not None:  # rule map, governed, traction: on the true maps (_map_traction)
-            d, map_on = self._map_traction(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
+        if map_governor is not None:
+            d, map_on = self._map_traction(map_governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
         else:
             d, map_on = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
         # the rule's P_e fit may underestimate P_e: near a limit check the true machine map, tighten once if needed
         p_fit = d.battery_power_fit_w
         pl, ph = window.plant_p_lo_w, window.plant_p_hi_w
-        if not map_native and (p_fit > NEAR_LIMIT * ph or p_fit < NEAR_LIMIT * pl):
+        if map_governor is None and (p_fit > NEAR_LIMIT * ph or p_fit < NEAR_LIMIT * pl):
             p_true = self.vehicle.machine.electric_power_w_scalar(self._k * w, d.motor_torque_nm) + self.rule.p_aux
             if not pl <= p_true <= ph:
                 err = p_true - p_fit

@@ -85,7 +85,7 @@ def pack_power_bounds(tab, sc, soe, dt):
 def pack_step(tab, sc, soe, p, dt):
     """``ScalarPack.step``: (current, next SoE) for battery power ``p`` over ``dt``."""
     ocv = interp(tab[0], tab[1], soe)
-    r = interp(tab[0], tab[2] if p > 0 else tab[3], soe)
+    r = interp(tab[0], tab[2] if p > 0 else tab[3], soe)  # R_dis or R_chg by the sign of p, as _current_next picks
     return _current_next(ocv, r, r, soe, p, dt, sc[PACK_LO], sc[PACK_HI], sc[PACK_EMAX])
 
 
