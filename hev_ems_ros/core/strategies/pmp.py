@@ -323,8 +323,9 @@ class ScalarPmpRule:
             xy = [self.speeds_radps, np.ascontiguousarray(model.engine_torque_max_nm, dtype=float)]
             for ys in (model.machine_torque_min_nm, model.machine_torque_max_nm):
                 xy += [self.speeds_radps, np.ascontiguousarray(ys, dtype=float)]
-        # the torque limits for rule.torque_limits (one tuple: one argument to dispatch) and the model's P_e(0) flag
-        self._limit_tables = (self.w_idle, self.w_max, self.wm_max, *xy, self._vehicle, self.zero_at_idle)
+        # the torque limits for rule.torque_limits and the model's P_e(0) flag, packed (one array: one argument)
+        self._limit_tables = rule.pack_limits(self.w_idle, self.w_max, self.wm_max, xy, self._vehicle,
+                                              self.zero_at_idle)
 
     def _interp(self, ys: list[float], x: float) -> float:
         xs = self._sp

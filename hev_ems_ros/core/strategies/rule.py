@@ -448,12 +448,45 @@ def pieces_at_speed(nodes, pieces, w, out):
             out[p, j] = interp_nodes(nodes, pieces[p, :, j], w)
 
 
+# ``limits``: the torque limit tables of ``prepare_one`` / ``limits_one`` packed into ONE float64 array (one
+# argument that numba dispatches as fast as any array; a tuple of the same 11 items cost ~0.8 us more per call):
+# [w_idle, w_max, wm_max, vehicle_curves, zero_at_idle, n_engine, n_machine_min, n_machine_max], then the engine's
+# max-torque curve x then y, the machine's min-torque curve x, y, its max-torque curve x, y.
+LIM_HEADER = 8
+
+
+def pack_limits(w_idle: float, w_max: float, wm_max: float, curves_xy, vehicle_curves: bool,
+                zero_at_idle: bool) -> np.ndarray:
+    """The ``limits`` array (above) of these tables; ``curves_xy``: engine x, y, machine min x, y, machine max x, y."""
+    parts = [np.asarray(a, dtype=float).ravel() for a in curves_xy]
+    if len(parts) != 6:
+        raise ValueError(f"pack_limits: 6 curve arrays expected, got {len(parts)}")
+    head = [w_idle, w_max, wm_max, float(vehicle_curves), float(zero_at_idle), parts[0].size, parts[2].size,
+            parts[4].size]
+    return np.ascontiguousarray(np.concatenate([np.asarray(head, dtype=float), *parts]))
+
+
+@_njit
+def unpack_limits(limits):
+    """(w_idle, w_max, wm_max, engine x, y, machine min x, y, machine max x, y, vehicle_curves, zero_at_idle) of a
+    ``pack_limits`` array (the curves as views)."""
+    n_e, n_lo, n_hi = int(limits[5]), int(limits[6]), int(limits[7])
+    a = LIM_HEADER
+    b = a + n_e
+    c = b + n_e
+    d = c + n_lo
+    e = d + n_lo
+    f = e + n_hi
+    return (limits[0], limits[1], limits[2], limits[a:b], limits[b:c], limits[c:d], limits[d:e], limits[e:f],
+            limits[f:f + n_hi], limits[3] != 0.0, limits[4] != 0.0)
+
+
 @_njit
 def limits_one(k, w, gear, limits):
     """(machine min, machine max, engine max) at shaft speed ``w`` as ``prepare_one`` reports them (``torque_limits``'
     curve values: 0 beyond the machine's max speed, NaN where the engine cannot drive), without the rest of the
     step (``limits`` as there)."""
-    w_idle, w_max, wm_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves, _ = limits
+    w_idle, w_max, wm_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves, _ = unpack_limits(limits)
     can_drive = gear > 0 and 0.0 < w and w <= w_max
     m_lo_raw, m_hi_raw, t_eng_raw, _, _, _ = torque_limits(
         k, w, can_drive, wm_max, w_idle, w_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves)
@@ -464,11 +497,12 @@ def limits_one(k, w, gear, limits):
 def prepare_one(nodes, fuel_pieces, electric_pieces, fuel_c0_idle, k, w, gear, t_dem, p_lo_w, p_hi_w, p_aux_w, max_iv,
                 limits):
     """The s-independent part of one step from the node tables: the limits (``torque_limits`` with ``limits`` =
-    (w_idle, w_max, wm_max, engine x, y, machine min x, y, machine max x, y, vehicle_curves, zero_at_idle), the
-    last the model's ``electric_zero_at_idle`` for ``prepare_step``), the pieces
+    ``pack_limits(w_idle, w_max, wm_max, engine x, y, machine min x, y, machine max x, y, vehicle_curves,
+    zero_at_idle)``, the last the model's ``electric_zero_at_idle`` for ``prepare_step``), the pieces
     interpolated at w, then ``prepare_step``. Returns (fuel, elec, prep, iv, n_iv, ti_max, m_lo, m_hi, m_lo_raw,
     m_hi_raw, t_eng_raw)."""
-    w_idle, w_max, wm_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves, zero_at_idle = limits
+    (w_idle, w_max, wm_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves,
+     zero_at_idle) = unpack_limits(limits)
     can_drive = gear > 0 and 0.0 < w and w <= w_max
     m_lo_raw, m_hi_raw, t_eng_raw, m_lo, m_hi, ti_max = torque_limits(
         k, w, can_drive, wm_max, w_idle, w_max, engine_x, engine_y, mmin_x, mmin_y, mmax_x, mmax_y, vehicle_curves)
