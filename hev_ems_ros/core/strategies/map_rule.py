@@ -43,9 +43,9 @@ docs/ONLINE_EMS.md, "The decision rule").
 Cost: the kernel 5.0-5.4 us at the median, 7.3-7.6 us p99 on WLTC's steps (``MapRule.decide``, 101 points; 3.4-3.6
 and 5.8-6.0 us with 41, 25 Dec 2026); a whole EMS decision with it (under the start governor, on a traction step, one
 call of this rule: its engine-on split, for the switch and as the split; the torque limits from ``rule.limits_one``):
-bench/RESULTS.md ("adaptive:map"; before the analytical decision was dropped from these steps and the battery rules
-were compiled, 25 Dec, load 1.6: p50 25-26 us, p99 32.5-33.9 us as each step's fastest of 5 runs, 70-91 us over all
-decisions). The numpy one-step
+bench/RESULTS.md ("adaptive:map", 25 Dec 05:34, load 1.8: p50 18.4-19.7 us, p99 24.6-26.5 us as each step's fastest
+of 5 runs, 33-53 us over all decisions; before the analytical decision was dropped from these steps and the battery
+rules were compiled, 02:49, load 1.6: p50 25-26 us, p99 32.5-33.9 us, 70-91 us). The numpy one-step
 table it replaces took milliseconds. Compiled on first use (``cache=True``): 30-70 s once per machine (measured
 on the loaded 2-CPU machine), 1.7 s to load afterwards; switching a running EMS to ``rule: map`` also derives its
 s0 and G (``map_rule_s0``, ``map_rule_sensitivity_w``, or with the governor ``governed_sensitivity``: 1-3 s, again
