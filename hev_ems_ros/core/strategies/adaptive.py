@@ -712,10 +712,11 @@ class OnlineEms:
             p_fit_off = self.rule.electric_power_fit(w, t / self._k) + self.rule.p_aux
             if p_fit_off > NEAR_LIMIT * p_hi:
                 p_hi = min(p_hi, off_split_window(self.vehicle, w, t, p_fit_off, p_hi))
+        map_on: MapOnSplit | None = None  # the map rule's engine-on split of this step, where already made
         if map_governor is not None:
             d, map_on = self._map_traction(map_governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
         else:
-            d, map_on = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
+            d = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s)
         # the rule's P_e fit may underestimate P_e: near a limit check the true machine map, tighten once if needed
         p_fit = d.battery_power_fit_w
         pl, ph = window.plant_p_lo_w, window.plant_p_hi_w
@@ -724,7 +725,7 @@ class OnlineEms:
             if not pl <= p_true <= ph:
                 err = p_true - p_fit
                 p_lo, p_hi = min(p_lo - min(err, 0.0), 0.0), max(p_hi - max(err, 0.0), 0.0)
-                d, map_on = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s, soe_f)
+                d = self._decide_in(governor, w, t, gear, s, (p_lo, p_hi), dt_s)
         if governor is not None:
             governor.accept()  # the governor's state after this step (start_governor.py)
         elif gov is not None:
@@ -741,16 +742,12 @@ class OnlineEms:
                         self._status(w, t, gear, d, p_lo, p_hi))
 
     def _decide_in(self, governor: StartGovernor | None, w: float, t: float, gear: int, s: float,
-                   window: tuple[float, float], dt_s: float, soe: float) -> tuple[OneStepDecision, MapOnSplit | None]:
-        """The rule's decision in the battery power ``window``: the governed one (engine state by the start cost and
-        the min times) or the plain rule's; with ``rule: map`` the governor switches a traction step on the map-exact
-        Hamiltonians (``_map_switch``), and the map rule's engine-on split it priced comes with it (else None)."""
+                   window: tuple[float, float], dt_s: float) -> OneStepDecision:
+        """The analytical rule's decision in the battery power ``window``: the governed one (engine state by the start
+        cost and the min times) or the plain rule's."""
         if governor is None:
-            return self.rule.decide_step(w, t, gear, s, self.onoff, window), None
-        d = governor.decide(w, t, gear, s, window, dt_s)
-        if self.rule_name == "map" and t > 0.0 and w > 0.0 and gear > 0:
-            return self._map_switch(governor, d, w, t, gear, s, window, dt_s, soe)
-        return d, None
+            return self.rule.decide_step(w, t, gear, s, self.onoff, window)
+        return governor.decide(w, t, gear, s, window, dt_s)
 
     def _map_traction(self, governor: StartGovernor, w: float, t: float, gear: int, s: float,
                       window: tuple[float, float], dt_s: float,
@@ -761,7 +758,7 @@ class OnlineEms:
         map rule has no engine-on candidate in the battery window, the governed analytical decision (``_decide_in``)."""
         on = self.map_rule.step(w, t, gear, dt_s, soe, s, False)
         if not math.isfinite(on.hamiltonian_g):
-            return self._decide_in(governor, w, t, gear, s, window, dt_s, soe)
+            return self._decide_in(governor, w, t, gear, s, window, dt_s), None
         m_lo, m_hi, t_eng = limits_one(self.rule.k, w, gear, self.rule._limit_tables)
         base = OneStepDecision(True, on.engine_torque_nm, on.motor_torque_nm, on.brake_torque_nm, on.battery_power_w,
                                m_lo, m_hi, t_eng)
@@ -769,22 +766,17 @@ class OnlineEms:
 
     def _map_switch(self, governor: StartGovernor, d: OneStepDecision, w: float, t: float, gear: int, s: float,
                     window: tuple[float, float], dt_s: float, soe: float,
-                    on: MapSplit | None = None) -> tuple[OneStepDecision, MapOnSplit | None]:
+                    on: MapSplit) -> tuple[OneStepDecision, MapOnSplit]:
         """``rule: map`` with the start governor, a traction step: the governor's switch (``decide_switch``) on the
-        MAP-EXACT Hamiltonians (``d`` gives the limits; ``on``: the map rule's engine-on split when already made): H_on
-        the map rule with the engine on (``MapRule.step``), H_off pure electric on the true machine map with the battery
-        losses at the measured SoE, as the map rule prices it; pure electric only where the machine gives the
-        demand within ``window``. The engine-on split is then the map rule's (``decide``). Braking and standstill
-        steps keep the analytical switch (the same split either way: only the idle fuel differs). Returns the
-        decision and the engine-on split (``_map_split``'s, made once)."""
-        if on is None:
-            on = self.map_rule.step(w, t, gear, dt_s, soe, s, False)
-        if not math.isfinite(on.hamiltonian_g):
-            return d, None
+        MAP-EXACT Hamiltonians. ``on`` is the map rule's engine-on split (``MapRule.step``, H finite) and ``d`` that
+        split with the step's torque limits (``_map_traction``). H_off: pure electric on the true machine map with the
+        battery losses at the measured SoE, as the map rule prices it; pure electric only where the machine gives the
+        demand within ``window``. Braking and standstill steps keep the analytical switch (the same split either way:
+        only the idle fuel differs). Returns the decision and the engine-on split (``_map_split``'s, made once)."""
         split = (on.engine_on, on.engine_torque_nm, on.motor_torque_nm, on.brake_torque_nm, on.battery_power_w)
         em, k, p_aux = self.vehicle.machine, self._k, self.rule.p_aux
         w_e, te = k * w, t / k
-        te_max = float(em.max_torque.scalar(w_e)) if w_e <= self._wm_max else 0.0
+        te_max = d.machine_max_torque_nm  # the machine's limit curve at w_e, 0 beyond its max speed
         off_ok = te <= te_max + 1e-9
         h_off, p_off = math.inf, 0.0
         if off_ok:
@@ -801,8 +793,7 @@ class OnlineEms:
             ev_max, reserve = k * te_batt, governor.road_load_nm(w, gear, accel)
         h_on = on.hamiltonian_g * self._lhv / dt_s
         if governor.decide_switch(h_on, h_off, off_ok, s, dt_s, ev_max_nm=ev_max, reserve_nm=reserve):
-            return _with_split(d, True, d.engine_torque_nm, d.motor_torque_nm, d.brake_torque_nm,
-                               d.battery_power_fit_w), split
+            return d, split
         return _with_split(d, False, 0.0, te, 0.0, p_off), split
 
     def _guard_demand(self, d: OneStepDecision, w: float, t: float, dt_s: float, plant_p_hi: float,
