@@ -309,6 +309,8 @@ def test_run_rejects_unknown_ems_parameters(tmp_path, vehicle, nedc):
         run_closed_loop(nedc, vehicle, tmp_path / "x.mcap", {"no_such_param": 1.0}, max_steps=3)
     with pytest.raises(UserError, match="time_constant_s"):
         run_closed_loop(nedc, vehicle, tmp_path / "x.mcap", {"time_constant_s": -5.0}, max_steps=3)
+    with pytest.raises(UserError, match="monitors"):
+        run_closed_loop(nedc, vehicle, tmp_path / "x.mcap", {}, max_steps=3, monitors=-1)
     assert not (tmp_path / "x.mcap").exists()
 
 

@@ -64,9 +64,12 @@ class LoopConfig:
     record_clock: bool = False
     start_timeout_s: float = 30.0
     ems_respawns: int = 3
+    monitors: int = 0
 
-    def sim_values(self, wait_for_subscribers: int) -> dict[str, Any]:
-        """The sim parameters of this run."""
+    def sim_values(self, recording: bool) -> dict[str, Any]:
+        """The sim parameters of this run: before step 0 the sim waits for the EMS, the recorder
+        (``recording``) and the ``monitors``."""
+        wait_for_subscribers = 1 + int(recording) + self.monitors
         return {"cycle": self.cycle.name, "vehicle": _vehicle_spec(self.vehicle), "initial_soe": float(self.soe0),
                 "max_steps": int(self.max_steps), "reply_timeout_s": float(self.reply_timeout_s), "mode": self.mode,
                 "rate_hz": float(self.rate_hz), "wait_for_subscribers": wait_for_subscribers,
@@ -98,21 +101,27 @@ def run_closed_loop(cycle="nedc", vehicle=None, bag_path: str | os.PathLike | No
                     strategy: str = "adaptive", soe0: float = 0.5, max_steps: int = 0,
                     reply_timeout_s: float = 1.0, mode: str = "lockstep", rate_hz: float = 10.0,
                     executor: str = "auto", core_factory=None, plan=None, record_clock: bool = False,
-                    start_timeout_s: float = 30.0, ems_respawns: int = 3) -> LoopResult:
+                    start_timeout_s: float = 30.0, ems_respawns: int = 3, monitors: int = 0) -> LoopResult:
     """Run one cycle in the closed loop and record it to ``bag_path`` (None: no recording).
 
     ``cycle``/``vehicle``: objects, names or paths. ``ems_params``: OnlineEms parameters (the rest
     keep their defaults); ``strategy``: adaptive | fixed | plan. ``max_steps`` > 0 stops early.
     ``core_factory``/``plan``: in-process only (a class with OnlineEms's interface; a plan; a
     core_factory given to a processes run must be importable as module:Class by the children).
-    ``ems_respawns``: processes mode, how often a dead EMS process is started again."""
+    ``ems_respawns``: processes mode, how often a dead EMS process is started again.
+    ``monitors``: how many other nodes, each subscribing /hev/demand, /hev/state and
+    /hev/torque_split as a recorder does, the sim waits for before its first demand (so that they
+    see the run from step 0; ``start_timeout_s`` bounds the wait)."""
+    if not isinstance(monitors, int) or monitors < 0:
+        raise UserError(f"monitors: {monitors!r} is not a count of nodes (an integer >= 0)")
     cyc, veh = _resolve(cycle, vehicle)
     params = dict(ems_params or {})
     validate_ems_params(strategy, params, core_factory)
     cfg = LoopConfig(cycle=cyc, vehicle=veh, ems_params=params, strategy=strategy, soe0=soe0, max_steps=max_steps,
                      reply_timeout_s=reply_timeout_s, mode=mode, rate_hz=rate_hz, executor=executor,
                      core_factory=core_factory, plan=plan, record_clock=record_clock,
-                     start_timeout_s=start_timeout_s, ems_respawns=ems_respawns)
+                     start_timeout_s=start_timeout_s, ems_respawns=ems_respawns,
+                     monitors=monitors)
     ros_env.ensure_local_dds()
     bag = BagWriter(bag_path) if bag_path is not None else None
     try:
@@ -206,7 +215,7 @@ def _run_in_process(cfg: LoopConfig, bag: BagWriter | None) -> LoopResult:
             raise UserError(f"EMS parameters: {exc}") from None
         nodes.append(ems)
         sim = SimNode(context=context, vehicle=cfg.vehicle, cycle=cfg.cycle, fallback=ems.core.fallback_split,
-                      parameter_overrides=_to_parameters({**cfg.sim_values(2 if bag is not None else 1),
+                      parameter_overrides=_to_parameters({**cfg.sim_values(bag is not None),
                                                           "start_timeout_s": 10.0}))
         nodes.append(sim)
         executor = make_executor(context, cfg.executor)
@@ -338,7 +347,7 @@ def _run_processes(cfg: LoopConfig, bag: BagWriter | None) -> LoopResult:
         ems_yaml.write_text(yaml.safe_dump({"hev_ems": {"ros__parameters": {
             "vehicle": _vehicle_spec(veh), "strategy": strategy, "core_class": core_class, **ems_params}}}))
         summary_path = tmpd / "summary.json"
-        sim_values = {**cfg.sim_values(2 if bag is not None else 1), "cycle": cyc.source,
+        sim_values = {**cfg.sim_values(bag is not None), "cycle": cyc.source,
                       "summary_path": str(summary_path), "core_class": core_class}
         sim_yaml = tmpd / "sim.yaml"
         sim_yaml.write_text(yaml.safe_dump({"hev_sim": {"ros__parameters": sim_values}}))
