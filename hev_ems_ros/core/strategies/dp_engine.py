@@ -95,6 +95,26 @@ def _offer(v, slot, e, fuel, s2, j_next, m_next, b_next, jb_next, lo, ds):
         v[slot] = c
 
 
+@njit(inline="always")
+def _offer_run(v, e_a, e_b, fuel, s2, j_next, m_next, b_next, jb_next, lo, ds):
+    """``_offer`` into the engine states e_a .. e_b - 1 (slot e each) of one control: the grid position
+    of s2 is computed once for all of them (bitwise what ``_ctg`` computes for each: the same
+    operations; a state whose boundary line is above s2 takes ``_offer``'s own path)."""
+    n = j_next.shape[1]
+    x = (s2 - lo) / ds
+    j = int(x)
+    j = min(j, n - 2)
+    j = max(j, 0)
+    f = x - j
+    for e in range(e_a, e_b):
+        if s2 < b_next[e] or j < m_next[e]:  # at or below the boundary line, or between it and node m
+            _offer(v, e, e, fuel, s2, j_next, m_next, b_next, jb_next, lo, ds)
+            continue
+        c = fuel + (j_next[e, j] + (j_next[e, j + 1] - j_next[e, j]) * f)
+        if c < v[e]:
+            v[e] = c
+
+
 @njit(parallel=True)
 def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid_rd, grid_rc, v_min, v_max, lo, hi,
                      e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, j_out, scratch, x_off, x_on, x_start,
@@ -125,16 +145,14 @@ def _backward_states(fo, po, co, fn, pn, pns, cn, start_fuel, dt, grid_ocv, grid
             s2 = soe - p * gain / (ocv + math.sqrt(max(ocv2 - (four_rd if p > 0 else four_rc) * p, 0.0)))
             if lo - 1e-12 <= s2 <= hi + 1e-12:
                 s2 = min(max(s2, lo), hi)
-            for t in range(n_off):
-                _offer(v, t, t, fo[u], s2, j_next, m_next, b_next, jb_next, lo, ds)
+            _offer_run(v, 0, n_off, fo[u], s2, j_next, m_next, b_next, jb_next, lo, ds)
         for u in range(cn):  # engine on: staying on, and starting (with the cranking power)
             p = pn[u]
             if not (p > p_hi or p < p_lo):
                 s2 = soe - p * gain / (ocv + math.sqrt(max(ocv2 - (four_rd if p > 0 else four_rc) * p, 0.0)))
                 if lo - 1e-12 <= s2 <= hi + 1e-12:
                     s2 = min(max(s2, lo), hi)
-                for t in range(t_on_lo, n_on):
-                    _offer(v, n_off + t, n_off + t, fn[u], s2, j_next, m_next, b_next, jb_next, lo, ds)
+                _offer_run(v, n_off + t_on_lo, n_st, fn[u], s2, j_next, m_next, b_next, jb_next, lo, ds)
             p = pns[u]
             if not (p > p_hi or p < p_lo):
                 s2 = soe - p * gain / (ocv + math.sqrt(max(ocv2 - (four_rd if p > 0 else four_rc) * p, 0.0)))
@@ -287,6 +305,34 @@ def _boundary_state(s_a, s_b, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, ta
     return s_b, c
 
 
+@njit(parallel=True)
+def _boundary_lines(j_k, grid, m_k, b_k, jb_k, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd,
+                    tab_rc, v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on,
+                    x_start, k):
+    """Every engine state's boundary line at step k (one state per thread): its first finite node m_k[e],
+    the lowest feasible SoE b_k[e] (``_boundary_state`` between the nodes m - 1 and m) and the cost on it
+    jb_k[e]; the nodes below m set to +inf. A state with no finite node gets m = n - 1, b = jb = +inf."""
+    n = j_k.shape[1]
+    for e in numba.prange(j_k.shape[0]):
+        first = -1
+        for j in range(n):
+            if j_k[e, j] < np.inf:
+                first = j
+                break
+        if first < 0:
+            m_k[e], b_k[e], jb_k[e] = n - 1, np.inf, np.inf
+            continue
+        if first == 0:
+            b, jb = lo, j_k[e, 0]
+        else:
+            b, jb = _boundary_state(grid[first - 1], grid[first], e, fo, po, co, fn, pn, pns, cn, start_fuel, dt,
+                                    tab_soc, tab_ocv, tab_rd, tab_rc, v_min, v_max, lo, hi, e_max, n_off, n_on,
+                                    j_next, m_next, b_next, jb_next, ds, x_off, x_on, x_start, k)
+        m_k[e], b_k[e], jb_k[e] = first, b, jb
+        for j in range(first):
+            j_k[e, j] = np.inf
+
+
 @njit
 def _forward_states(soe0, e0, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd, tab_rc, v_min,
                     v_max, lo, hi, e_max, n_off, n_on, j_all, m_all, b_all, jb_all, ds, u_out, mode_out, soe_out,
@@ -351,9 +397,10 @@ def _warm_up_states() -> None:
     _backward_states(one[0], one[0], 1, one[0], one[0], one[0], 1, f64(0.0), f64(1.0), np.ones(3), np.ones(3),
                      np.ones(3), f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), 1, 1, j[1], m[1], b[1], b[1],
                      f64(0.5), np.zeros((2, 3)), np.zeros((3, 3)), x, x, x, 0)
-    _boundary_state(f64(0.0), f64(1.0), 0, one[0], one[0], 1, one[0], one[0], one[0], 1, f64(0.0), f64(1.0), tab,
-                    tab + 1, tab + 1, tab + 1, f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), 1, 1, j[1], m[1],
-                    b[1], b[1], f64(0.5), x, x, x, 0)
+    _boundary_lines(np.zeros((2, 3)), np.array([0.0, 0.5, 1.0]), m[0].copy(), b[0].copy(), b[0].copy(), one[0],
+                    one[0], 1, one[0], one[0], one[0], 1, f64(0.0), f64(1.0), tab, tab + 1, tab + 1, tab + 1,
+                    f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), 1, 1, j[1], m[1], b[1], b[1], f64(0.5), x, x,
+                    x, 0)
     _forward_states(f64(0.5), 0, one, one, cnt, one, one, one, cnt, f64(0.0), np.ones(1), tab, tab + 1, tab + 1,
                     tab + 1, f64(0.0), f64(10.0), f64(0.0), f64(1.0), f64(1.0), 1, 1, np.zeros((2, 2, 3)), m, b, b,
                     f64(0.5), np.zeros(1, dtype=np.int64), np.zeros(1, dtype=np.int64), np.zeros(1), x, x, x,
@@ -425,23 +472,12 @@ def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_
         nxt = (j_all[k + 1], m_all[k + 1], b_all[k + 1], jb_all[k + 1], ds)
         _backward_states(*args_k, grid_ocv, grid_rd, grid_rc, v_min, v_max, lo, hi, e_max, n_off, n_on, *nxt,
                          j_all[k], scratch, *xargs, k)
-        ok = np.isfinite(j_all[k])
-        if not ok.any():
+        _boundary_lines(j_all[k], grid, m_all[k], b_all[k], jb_all[k], *args_k, *battery_args, n_off, n_on, *nxt,
+                        *xargs, k)
+        if not np.isfinite(b_all[k]).any():
             raise InfeasibleError(f"DP: no feasible path at step {k} (t = {float(demand.time_s[k]):g} s) from any "
                                   f"SoE and engine state (start model: min on {start.min_on_s:g} s, min off "
                                   f"{start.min_off_s:g} s)")
-        for e in range(n_st):
-            if not ok[e].any():
-                m_all[k, e], b_all[k, e], jb_all[k, e] = n_soe - 1, np.inf, np.inf
-                continue
-            first = int(np.argmax(ok[e]))
-            if first == 0:
-                b_k, jb_k = lo, float(j_all[k, e, 0])
-            else:
-                b_k, jb_k = _boundary_state(float(grid[first - 1]), float(grid[first]), e, *args_k, *battery_args,
-                                            n_off, n_on, *nxt, *xargs, k)
-            m_all[k, e], b_all[k, e], jb_all[k, e] = first, b_k, jb_k
-            j_all[k, e, :first] = np.inf
         if bar is not None:
             bar.update(1)
     if bar is not None:
