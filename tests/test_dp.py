@@ -247,3 +247,25 @@ def test_grid_study_rows(vehicle):
     assert [r["n_soe"] for r in rows] == [100, 200]
     assert rows[0]["change_pct"] is None and isinstance(rows[1]["change_pct"], float)
     assert all(r["soe_final"] >= 0.5 - 1e-9 and r["fuel_g"] > 0 for r in rows)
+
+
+def test_a_table_beyond_the_available_memory_is_refused_before_the_solve(vehicle, nedc, monkeypatch):
+    """The cost-to-go table's size is checked against the memory available before anything is allocated:
+    a clear UserError naming the size and what to change, instead of a MemoryError halfway through."""
+    from hev_ems_ros.core.errors import UserError
+
+    assert (dp.available_memory_bytes() or 0) > 0  # Linux: /proc/meminfo
+    d = compute_demand(nedc, vehicle)
+    n_soe = 2000
+    n_states = 6  # the default start model: min on 3 s, min off 3 s at 1 s steps
+    need = 8 * (d.steps + 1) * n_states * n_soe
+    monkeypatch.setattr(dp, "available_memory_bytes", lambda: int(need / dp.DP_MEMORY_SHARE) - 1)
+    with pytest.raises(UserError, match=r"6 engine state\(s\) x 2000 SoE points.*min on/off times \(3 / 3 s\) at a "
+                                        r"1 s step make 6 engine states.*--no-start-cost"):
+        dp.solve_dp(vehicle, d, 0.5, True, n_soe=n_soe)
+    paper = dataclasses.replace(vehicle, engine=dataclasses.replace(vehicle.engine, start=None))
+    with pytest.raises(UserError, match=r"1 engine state\(s\) x 12000 SoE points.*--dp-soe-points"):
+        dp.solve_dp(paper, d, 0.5, True, n_soe=n_soe * 6)
+    # just enough memory: the check lets the solve run
+    monkeypatch.setattr(dp, "available_memory_bytes", lambda: int(need / dp.DP_MEMORY_SHARE) + 1)
+    assert dp.solve_dp(vehicle, d, 0.5, True, n_soe=n_soe).info["engine_states"] == n_states

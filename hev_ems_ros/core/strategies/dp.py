@@ -51,6 +51,7 @@ sits on a map node; with them 11 uniform points are as good as ~100 without.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -471,6 +472,38 @@ def warm_up() -> None:
              np.zeros(1, dtype=np.int64), np.zeros(1), ext, np.zeros(1), np.zeros(1))
 
 
+DP_MEMORY_SHARE = 0.8  # the cost-to-go table may take this share of the memory available when the DP starts
+
+
+def available_memory_bytes() -> int | None:
+    """Memory available to a new allocation now: MemAvailable of /proc/meminfo (Linux), else the free
+    physical pages (sysconf); None where neither is known."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_table_memory(n_steps: int, n_states: int, n_soe: int, remedy: str) -> None:
+    """UserError, before anything is allocated, when the DP's cost-to-go table ((n_steps + 1) x n_states x
+    n_soe float64) would take more than DP_MEMORY_SHARE of the memory available now (a long or finely
+    sampled trip would otherwise end in a MemoryError or the OOM killer halfway through)."""
+    need = 8 * (n_steps + 1) * n_states * n_soe
+    avail = available_memory_bytes()
+    if avail is None or need <= DP_MEMORY_SHARE * avail:
+        return
+    raise UserError(f"DP: its cost-to-go table needs {need / 2**30:.1f} GiB ({n_steps} steps x {n_states} engine "
+                    f"state(s) x {n_soe} SoE points x 8 bytes), more than {DP_MEMORY_SHARE:.0%} of the "
+                    f"{avail / 2**30:.1f} GiB available now; {remedy}")
+
+
 def default_n_soe(vehicle: Vehicle) -> int:
     """The default SoE grid: DEFAULT_N_SOE points, more for a large pack so that one node is at most
     SOE_NODE_ENERGY_J of battery energy (capped at MAX_DEFAULT_N_SOE). With a fixed 2000 points a 4.8 kWh
@@ -507,6 +540,7 @@ def solve_dp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff: 
 
         return solve_dp_engine_states(vehicle, demand, soe0, n_soe, n_torque, n_brake, map_knots, progress,
                                       compile_s, battery_extremes)
+    check_table_memory(demand.steps, 1, n_soe, "give fewer SoE points (`--dp-soe-points`) or split the trip")
     t_start = time.process_time()
     w_start = time.perf_counter()  # cpu_s is wall time of the solve (the paper's "CPU s"); cpu_process_s in info
     miss = find_trace_miss(vehicle, demand, soe0)

@@ -59,6 +59,7 @@ from .dp import (
     _progress_bar,
     apply_extremes,
     candidate_controls,
+    check_table_memory,
     plant_checked_info,
     soe_grid,
     with_extra_power,
@@ -305,7 +306,7 @@ def _boundary_state(s_a, s_b, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, ta
     return s_b, c
 
 
-@njit(parallel=True)
+@njit
 def _boundary_lines(j_k, grid, m_k, b_k, jb_k, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd,
                     tab_rc, v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on,
                     x_start, k):
@@ -313,7 +314,7 @@ def _boundary_lines(j_k, grid, m_k, b_k, jb_k, fo, po, co, fn, pn, pns, cn, star
     the lowest feasible SoE b_k[e] (``_boundary_state`` between the nodes m - 1 and m) and the cost on it
     jb_k[e]; the nodes below m set to +inf. A state with no finite node gets m = n - 1, b = jb = +inf."""
     n = j_k.shape[1]
-    for e in numba.prange(j_k.shape[0]):
+    for e in range(j_k.shape[0]):
         first = -1
         for j in range(n):
             if j_k[e, j] < np.inf:
@@ -420,6 +421,13 @@ def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_
     dt = np.ascontiguousarray(demand.dt_s, dtype=float)
     if dt.size and float(np.max(np.abs(dt - dt[0]))) > UNIFORM_DT_TOLERANCE_S:
         raise UserError("DP with a start model needs a uniform time step (the min on/off times are counted in steps)")
+    step_dt = float(dt[0]) if dt.size else 1.0
+    n_off, n_on = run_steps(start.min_off_s, step_dt), run_steps(start.min_on_s, step_dt)
+    check_table_memory(dt.size, n_off + n_on, n_soe,
+                       f"the min on/off times ({start.min_on_s:g} / {start.min_off_s:g} s) at a {step_dt:g} s step "
+                       f"make {n_off + n_on} engine states: resample the cycle to a coarser step, give fewer SoE "
+                       "points (`--dp-soe-points`), split the trip, or solve without the start model "
+                       "(`--no-start-cost`)")
     t_start = time.process_time()
     w_start = time.perf_counter()
     miss = find_trace_miss(vehicle, demand, soe0)
@@ -446,8 +454,6 @@ def solve_dp_engine_states(vehicle: Vehicle, demand, soe0: float, n_soe: int, n_
                                                                      on_table.battery_power_w, power_start,
                                                                      fill=(np.inf, 0.0, 0.0))
     n_steps = dt.size
-    step_dt = float(dt[0]) if n_steps else 1.0
-    n_off, n_on = run_steps(start.min_off_s, step_dt), run_steps(start.min_on_s, step_dt)
     n_st = n_off + n_on
     e0 = n_off - 1  # off_{n_off}: the off-run before the first start is exempt
     ds, grid, grid_ocv, grid_rd, grid_rc, battery_args = soe_grid(bat, n_soe)
