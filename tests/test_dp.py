@@ -7,6 +7,7 @@ the battery model or the constraint handling.
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 import numpy as np
 import pytest
@@ -254,7 +255,8 @@ def test_a_table_beyond_the_available_memory_is_refused_before_the_solve(vehicle
     a clear UserError naming the size and what to change, instead of a MemoryError halfway through."""
     from hev_ems_ros.core.errors import UserError
 
-    assert (dp.available_memory_bytes() or 0) > 0  # Linux: /proc/meminfo
+    if sys.platform.startswith("linux"):
+        assert (dp.available_memory_bytes() or 0) > 0  # /proc/meminfo
     d = compute_demand(nedc, vehicle)
     n_soe = 2000
     n_states = 6  # the default start model: min on 3 s, min off 3 s at 1 s steps

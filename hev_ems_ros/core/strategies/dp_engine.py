@@ -310,7 +310,8 @@ def _boundary_state(s_a, s_b, e, fo, po, co, fn, pn, pns, cn, start_fuel, dt, ta
 def _boundary_lines(j_k, grid, m_k, b_k, jb_k, fo, po, co, fn, pn, pns, cn, start_fuel, dt, tab_soc, tab_ocv, tab_rd,
                     tab_rc, v_min, v_max, lo, hi, e_max, n_off, n_on, j_next, m_next, b_next, jb_next, ds, x_off, x_on,
                     x_start, k):
-    """Every engine state's boundary line at step k (one state per thread): its first finite node m_k[e],
+    """Every engine state's boundary line at step k, in one call (serial: a second parallel region per step
+    is slower on a loaded machine, docs/DESIGN_NOTES.md): its first finite node m_k[e],
     the lowest feasible SoE b_k[e] (``_boundary_state`` between the nodes m - 1 and m) and the cost on it
     jb_k[e]; the nodes below m set to +inf. A state with no finite node gets m = n - 1, b = jb = +inf."""
     n = j_k.shape[1]
