@@ -265,19 +265,30 @@ def candidate_controls(vehicle: Vehicle, demand: Demand, engine_onoff: bool = Tr
 
 
 @njit(inline="always")
+def grid_position(s, lo, ds, n):
+    """(node j, fraction f) of SoE s on the grid lo + i ds, i < n: s between nodes j and j + 1, j in [0, n - 2]."""
+    x = (s - lo) / ds
+    j = int(x)
+    j = min(j, n - 2)
+    j = max(j, 0)
+    return j, x - j
+
+
+@njit(inline="always")
+def node_interp(values, j, f):
+    """Linear interpolation of ``values`` (one per grid node) at ``grid_position``'s (j, f)."""
+    return values[j] + (values[j + 1] - values[j]) * f
+
+
+@njit(inline="always")
 def _ctg(j_next, m_next, b_next, jb_next, lo, ds, s):
     """Cost-to-go at SoE s: linear on the grid, between (b, J(b)) and node m below node m, inf below b."""
     if s < b_next - 1e-12:
         return np.inf
     s = max(s, b_next)
-    n = j_next.size
-    x = (s - lo) / ds
-    j = int(x)
-    j = min(j, n - 2)
-    j = max(j, 0)
+    j, f = grid_position(s, lo, ds, j_next.size)
     if j >= m_next:
-        f = x - j
-        return j_next[j] + (j_next[j + 1] - j_next[j]) * f
+        return node_interp(j_next, j, f)
     # j = m - 1: between the boundary point and the first feasible node
     s_m = lo + m_next * ds
     if s_m <= b_next:

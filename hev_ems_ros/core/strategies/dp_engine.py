@@ -60,6 +60,8 @@ from .dp import (
     apply_extremes,
     candidate_controls,
     check_table_memory,
+    grid_position,
+    node_interp,
     plant_checked_info,
     soe_grid,
     with_extra_power,
@@ -99,19 +101,14 @@ def _offer(v, slot, e, fuel, s2, j_next, m_next, b_next, jb_next, lo, ds):
 @njit(inline="always")
 def _offer_run(v, e_a, e_b, fuel, s2, j_next, m_next, b_next, jb_next, lo, ds):
     """``_offer`` into the engine states e_a .. e_b - 1 (slot e each) of one control: the grid position
-    of s2 is computed once for all of them (bitwise what ``_ctg`` computes for each: the same
-    operations; a state whose boundary line is above s2 takes ``_offer``'s own path)."""
-    n = j_next.shape[1]
-    x = (s2 - lo) / ds
-    j = int(x)
-    j = min(j, n - 2)
-    j = max(j, 0)
-    f = x - j
+    of s2 is computed once for all of them (``_ctg``'s own ``grid_position`` and ``node_interp``; a state
+    whose boundary line is above s2, or node m above s2's node, takes ``_offer``'s own path)."""
+    j, f = grid_position(s2, lo, ds, j_next.shape[1])
     for e in range(e_a, e_b):
         if s2 < b_next[e] or j < m_next[e]:  # at or below the boundary line, or between it and node m
             _offer(v, e, e, fuel, s2, j_next, m_next, b_next, jb_next, lo, ds)
             continue
-        c = fuel + (j_next[e, j] + (j_next[e, j + 1] - j_next[e, j]) * f)
+        c = fuel + node_interp(j_next[e], j, f)
         if c < v[e]:
             v[e] = c
 
