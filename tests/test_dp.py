@@ -250,14 +250,14 @@ def test_grid_study_rows(vehicle):
     assert all(r["soe_final"] >= 0.5 - 1e-9 and r["fuel_g"] > 0 for r in rows)
 
 
-def test_a_table_beyond_the_available_memory_is_refused_before_the_solve(vehicle, nedc, monkeypatch):
+def test_a_table_beyond_the_available_memory_is_refused_before_the_solve(vehicle, monkeypatch):
     """The cost-to-go table's size is checked against the memory available before anything is allocated:
     a clear UserError naming the size and what to change, instead of a MemoryError halfway through."""
     from hev_ems_ros.core.errors import UserError
 
     if sys.platform.startswith("linux"):
         assert (dp.available_memory_bytes() or 0) > 0  # /proc/meminfo
-    d = compute_demand(nedc, vehicle)
+    d = demand_of(vehicle, [0, 10, 25, 40, 40, 30, 15, 0, 0, 0])  # the size check reads only the step count
     n_soe = 2000
     n_states = 6  # the default start model: min on 3 s, min off 3 s at 1 s steps
     need = 8 * (d.steps + 1) * n_states * n_soe
