@@ -265,6 +265,9 @@ def main() -> int:
                     help="comma list of what the SDP decides, each starts|stops|both with an optional @SPEED (km/h:"
                          " the SDP only at or below it, the start governor above); the start governor decides the"
                          " rest. Default: both")
+    ap.add_argument("--own-s0", action="store_true",
+                    help="give each SDP variant's EMS the charge-sustaining s of its own twin on the synthetic trips "
+                         "(adaptive.governed_sensitivity with the SDP deciding) as s0, instead of the derived s0")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     params = {"rule": "map"}
@@ -278,6 +281,7 @@ def main() -> int:
     cache = fam.ReferenceCache(args.cache)
     by_name = {v.name: v for v in fam.training_vehicles() + fam.test_vehicles()}
     rows: dict[str, list] = {"governor": [], **{v[0]: [] for v in variants}}
+    own_s0: dict[tuple[str, str], float] = {}
     for name in args.vehicles.split(","):
         veh = by_name[name]
         t0 = time.perf_counter()
@@ -293,7 +297,14 @@ def main() -> int:
             for label, starts, stops, vmax in variants:
                 CTX["pol"], CFG["active"] = pol, True
                 CFG["starts"], CFG["stops"], CFG["vmax_mps"] = starts, stops, vmax
-                r1 = fam.row(veh, c, params, cache)
+                p1 = dict(params)
+                if args.own_s0:
+                    key = (name, label)
+                    if key not in own_s0:
+                        own_s0[key] = adaptive.governed_sensitivity(adaptive.OnlineEms(veh, params=p1), p1)[0]
+                    p1["s0"] = own_s0[key]
+                r1 = fam.row(veh, c, p1, cache)
+                r1["s0_used"] = p1.get("s0", r1.get("s0"))
                 CTX["pol"], CFG["active"] = None, False
                 rows[label].append(r1)
                 line += (f" | {label} {r1['gap_pct']:6.2f} % SoE {r1['soe_final']:.3f} starts {r1['starts']} "
