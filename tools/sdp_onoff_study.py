@@ -5,7 +5,7 @@ gives the method and the figures this script measured. It is kept so that the st
 carried on; nothing in the package uses it.
 
     PYTHONPATH=. .venv/bin/python tools/sdp_onoff_study.py --vehicles honda_insight_2000 \
-        --cycles nedc,wltc_class3b,udds --cache /tmp/refs.json [--max-speed-kmh 50] [--json]
+        --cycles nedc,wltc_class3b,udds --cache /tmp/refs.json [--variants both,starts,stops@50] [--json]
 
 How it works (``rule: map`` only):
 - **Demand model**: a Markov chain over (vehicle speed, acceleration) bins, counted from NEDC, WLTC 3b (issue
@@ -275,11 +275,18 @@ def main() -> int:
     variants = []
     for item in args.variants.split(","):
         what, _, speed = item.partition("@")
-        if what not in ("starts", "stops", "both"):
-            ap.error(f"--variants: {item!r}: starts, stops or both, with an optional @SPEED")
-        variants.append((item, what != "stops", what != "starts", float(speed) / 3.6 if speed else math.inf))
+        try:
+            vmax = float(speed) / 3.6 if speed else math.inf
+        except ValueError:
+            vmax = math.nan
+        if what not in ("starts", "stops", "both") or not vmax > 0.0:
+            ap.error(f"--variants: {item!r}: starts, stops or both, with an optional @SPEED in km/h (> 0)")
+        variants.append((item, what != "stops", what != "starts", vmax))
     cache = fam.ReferenceCache(args.cache)
     by_name = {v.name: v for v in fam.training_vehicles() + fam.test_vehicles()}
+    unknown = [n for n in args.vehicles.split(",") if n not in by_name]
+    if unknown:
+        ap.error(f"--vehicles: unknown {', '.join(unknown)}; the family has {', '.join(by_name)}")
     rows: dict[str, list] = {"governor": [], **{v[0]: [] for v in variants}}
     own_s0: dict[tuple[str, str], float] = {}
     for name in args.vehicles.split(","):
