@@ -1,8 +1,9 @@
 """Decision compute time of the online EMS (not a test): p50/p99/max of ``OnlineEms.decide`` over whole cycles.
 
 Run: ``cd /work/main && PYTHONPATH=. .venv/bin/python bench/bench_adaptive.py [--cycles nedc,wltc_class3b]
-[--repeat 5] [--rule analytical|map] [--json]``. Target: p99 < 50 us. The decision is the numba-compiled PMP rule
-(``strategies/rule.py``, compiled on first use: the warm-up run is not timed); ``--rule map`` the map-exact rule.
+[--repeat 5] [--rule analytical|map] [--param NAME=VALUE ...] [--json]``. Target: p99 < 50 us. The decision is
+the numba-compiled PMP rule (``strategies/rule.py``, compiled on first use: the warm-up run is not timed);
+``--rule map`` the map-exact rule.
 Each cycle is run ``--repeat`` times in closed loop on the plant (``online_eval.simulate_online``); only
 the ``decide`` calls are timed (perf_counter around each), garbage collector left on, as in the node.
 The load average is printed: on a shared machine other
@@ -19,6 +20,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -38,20 +40,32 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--mode", default="adaptive", choices=("adaptive", "fixed"))
     ap.add_argument("--rule", default="analytical", choices=("analytical", "map"), help="the EMS's decision rule")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help="an EMS parameter (repeatable), e.g. stop_policy=sdp")
     ap.add_argument("--per-step-min", action="store_true",
                     help="percentiles of each step's fastest decision over the repeats (load-robust)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    params: dict = {"rule": args.rule}
+    for item in args.param:
+        name, eq, value = item.partition("=")
+        if not eq:
+            ap.error(f"--param {item!r}: expected NAME=VALUE")
+        params[name] = yaml.safe_load(value)
+    problems = OnlineEms.validate_params(params)
+    if problems:
+        ap.error("--param: " + "; ".join(problems))
     vehicles = [load_vehicle()] + ([load_vehicle(INSIGHT)] if INSIGHT.is_file() else [])
     rows = []
     for vehicle in vehicles:
-        ems = OnlineEms(vehicle, args.mode, {"rule": args.rule})
+        ems = OnlineEms(vehicle, args.mode, params)
         for cycle in args.cycles.split(","):
             demand = compute_demand(load_cycle(cycle), vehicle)
             simulate_online(vehicle, demand, ems)  # warm-up
             runs = np.stack([simulate_online(vehicle, demand, ems)[2].decide_s for _ in range(args.repeat)])
             us = (runs.min(axis=0) if args.per_step_min else runs.ravel()) * 1e6
             rows.append({"vehicle": vehicle.name, "cycle": cycle, "mode": args.mode, "rule": args.rule,
+                         "params": {k: v for k, v in params.items() if k != "rule"},
                          "per_step_min": bool(args.per_step_min),
                          "decisions": int(us.size),
                          "p50_us": float(np.percentile(us, 50)), "p90_us": float(np.percentile(us, 90)),
@@ -61,7 +75,8 @@ def main() -> int:
         print(json.dumps({"load_avg_1min": load, "cpus": os.cpu_count(), "rows": rows}, indent=1))
         return 0
     what = "each step's fastest of" if args.per_step_min else "all decisions of"
-    print(f"OnlineEms.decide (rule {args.rule}), {what} {args.repeat} closed-loop runs per cycle; "
+    extra = "".join(f", {k} {v}" for k, v in params.items() if k != "rule")
+    print(f"OnlineEms.decide (rule {args.rule}{extra}), {what} {args.repeat} closed-loop runs per cycle; "
           f"load average {load:.2f} on {os.cpu_count()} CPUs")
     print(f"{'vehicle':20s} {'cycle':14s} {'n':>6s} {'p50 us':>7s} {'p90 us':>7s} {'p99 us':>7s} {'max us':>8s}")
     for r in rows:

@@ -70,3 +70,9 @@ hev_ems:
     stop_at_standstill: true
     # decision rule at the adapted s: analytical (Eq. 28 with the T_lim thresholds on the convex model, the paper's) or map (the same Hamiltonian minimised on the true maps, the ecms method one step at a time; slower)
     rule: analytical
+    # who decides engine stops above sdp_min_speed_kmh with rule map and the start governor: governor (its stop_cost_factor rule) or sdp (a stochastic DP learned from the EMS's own runs on fixed learning trips, stop_policy.py; about 2 s more to build the EMS or change a parameter; not the default, docs/ONLINE_EMS.md)
+    stop_policy: governor
+    # stop_policy sdp: the start cost in its value iteration, times the start cost H_f fuel_g + s electric_energy_j [0.0, 100.0]
+    sdp_start_cost_factor: 3.0
+    # stop_policy sdp: it decides stops above this vehicle speed only, km/h [0.0, 300.0]
+    sdp_min_speed_kmh: 50.0

@@ -68,6 +68,7 @@ from .plant_window import battery_power_window, demand_guard, off_split_window, 
 from .pmp import OneStepDecision, ScalarPmpRule, SoeModel, decide_steps, prepare_steps, solve_equivalence_factor
 from .rule import larger_root, limits_one
 from .start_governor import StartGovernor
+from .stop_policy import S_NODES_REL, CostRecorder, StopPolicy, demand_bin
 
 if TYPE_CHECKING:
     from .map_rule import MapSplit
@@ -182,10 +183,20 @@ PARAMETERS: dict[str, ParamSpec] = {
     "rule": ParamSpec("analytical", ("decision rule at the adapted s: analytical (Eq. 28 with the T_lim thresholds "
                                      "on the convex model, the paper's) or map (the same Hamiltonian minimised on "
                                      "the true maps, the ecms method one step at a time; slower)"), None),
+    "stop_policy": ParamSpec("governor", ("who decides engine stops above sdp_min_speed_kmh with rule map and the "
+                                          "start governor: governor (its stop_cost_factor rule) or sdp (a "
+                                          "stochastic DP learned from the EMS's own runs on fixed learning trips, "
+                                          "stop_policy.py; about 2 s more to build the EMS or change a "
+                                          "parameter; not the default, docs/ONLINE_EMS.md)"), None),
+    "sdp_start_cost_factor": ParamSpec(3.0, ("stop_policy sdp: the start cost in its value iteration, times the "
+                                             "start cost H_f fuel_g + s electric_energy_j"), (0.0, 100.0)),
+    "sdp_min_speed_kmh": ParamSpec(50.0, "stop_policy sdp: it decides stops above this vehicle speed only, km/h",
+                                   (0.0, 300.0)),
 }
 RULES = ("analytical", "map")  # choices of the string parameter "rule"
+STOP_POLICIES = ("governor", "sdp")  # choices of the string parameter "stop_policy"
 MapOnSplit = tuple[bool, float, float, float, float]  # rule map's split: engine_on, T_i, T_e, T_brake, P_batt
-CHOICES: dict[str, tuple[str, ...]] = {"rule": RULES}
+CHOICES: dict[str, tuple[str, ...]] = {"rule": RULES, "stop_policy": STOP_POLICIES}
 # the SoE loop's own parameters: the split at a given s (rule, governor, battery margin) does not depend on them
 LOOP_PARAMETERS = frozenset({
     "soe_target", "s0", "s_fixed", "time_constant_s", "integral_time_s", "gain_schedule", "governed_gain_schedule",
@@ -507,6 +518,11 @@ class OnlineEms:
             if isinstance(plan, StrategyResult):
                 s: Any = plan.info.get("equivalence_factor")
                 self._plan_s = float(s) if _is_number(s) else float("nan")
+        self.stop_recorder: CostRecorder | None = None  # stop_policy.learn: the per-step costs
+        self._stop_policy: StopPolicy | None = None
+        self._stop_policies: dict[Any, StopPolicy] = {}
+        self._bin = 0  # the (speed, acceleration) bin of this step (stop_policy.demand_bin)
+        self._speed_mps = 0.0
         self.params = {k: spec.default for k, spec in PARAMETERS.items()}
         self.set_params(params or {})
         self.reset(0.5)
@@ -585,6 +601,37 @@ class OnlineEms:
             self.integral = min(max(self.integral, -span), span)
             if p["soe_target"] != 0.0:
                 self.soe_target = float(p["soe_target"])
+        self._set_stop_policy(governed and self.rule_name == "map" and self.mode == "adaptive"
+                              and p["stop_policy"] == "sdp")
+
+    def _set_stop_policy(self, wanted: bool) -> None:
+        """``stop_policy: sdp``: learn the stop policy (``stop_policy.learn``) for these parameters, once per EMS
+        and parameter set; the learning runs drive this EMS, so its run state is kept and put back."""
+        self._stop_policy = None
+        if not wanted:
+            return
+        key = tuple(sorted(self.params.items()))
+        if key not in self._stop_policies:
+            from . import stop_policy
+
+            saved = self._run_state()
+            self._stop_policies[key] = stop_policy.learn(self, float(self.params["sdp_start_cost_factor"]),
+                                                         float(self.params["sdp_min_speed_kmh"]) / 3.6)
+            self._restore_run_state(saved)
+        self._stop_policy = self._stop_policies[key]
+
+    def _run_state(self) -> tuple:
+        gov = self.governor.__dict__ if self.governor is not None else {}
+        arrays = {k: gov[k].copy() for k in ("_state", "_out") if k in gov}
+        return (getattr(self, "integral", 0.0), getattr(self, "s", self.s0), getattr(self, "steps", 0),
+                getattr(self, "soe_target", None), arrays)
+
+    def _restore_run_state(self, saved: tuple) -> None:
+        self.integral, self.s, self.steps, target, arrays = saved
+        if target is not None:
+            self.soe_target = target
+        for k, v in arrays.items():
+            getattr(self.governor, k)[:] = v
 
     def _map_tuning(self, governed: bool) -> None:
         """``rule: map``: its rule (``map_rule.MapRule``), s0 and loop sensitivity G (``map_s0``,
@@ -698,6 +745,9 @@ class OnlineEms:
                 gov.commit(bool(d_plan.engine_on), dt_s)
             return d_plan
         v = float(vehicle_speed_mps) if _finite(vehicle_speed_mps) else 0.0
+        if self._stop_policy is not None or self.stop_recorder is not None:
+            a = float(vehicle_accel_mps2) if _finite(vehicle_accel_mps2) else 0.0
+            self._bin, self._speed_mps = demand_bin(v, a), v
         s = self.update_factor(soe_f, dt_s, v) if self.mode == "adaptive" else self.s_fixed
         self.s = s
         window = battery_power_window(self._pack, soe_f, dt_s, self.margin)
@@ -747,7 +797,25 @@ class OnlineEms:
         cost and the min times) or the plain rule's."""
         if governor is None:
             return self.rule.decide_step(w, t, gear, s, self.onoff, window)
-        return governor.decide(w, t, gear, s, window, dt_s)
+        d = governor.decide(w, t, gear, s, window, dt_s)
+        if t > 0.0 and w > 0.0 and gear > 0 or (self._stop_policy is None and self.stop_recorder is None):
+            return d
+        # braking and standstill: the engine on costs its idle fuel (the split is the same either way)
+        pol = self._stop_policy
+        decides = pol is not None and governor.engine_on and pol.applies(self._speed_mps)
+        if not decides and self.stop_recorder is None:
+            return d
+        idle_w = float(self.vehicle.engine.fuel_rate_gps(max(w, self._w_idle), 0.0)) * self._lhv
+        if self.stop_recorder is not None:
+            self.stop_recorder.idle(self._bin, idle_w)
+        if pol is None or not decides:
+            return d
+        on = pol.keep_on(self._bin, governor.run_s, idle_w, 0.0, True, s, dt_s)
+        governor.override(on, dt_s)
+        if on == d.engine_on:
+            return d
+        return OneStepDecision(on, 0.0, d.motor_torque_nm, d.brake_torque_nm, d.battery_power_fit_w,
+                               d.machine_min_torque_nm, d.machine_max_torque_nm, d.engine_max_torque_nm)
 
     def _map_traction(self, governor: StartGovernor, w: float, t: float, gear: int, s: float,
                       window: tuple[float, float], dt_s: float,
@@ -792,9 +860,31 @@ class OnlineEms:
                 else 0.0
             ev_max, reserve = k * te_batt, governor.road_load_nm(w, gear, accel)
         h_on = on.hamiltonian_g * self._lhv / dt_s
-        if governor.decide_switch(h_on, h_off, off_ok, s, dt_s, ev_max_nm=ev_max, reserve_nm=reserve):
+        if self.stop_recorder is not None:
+            self._record_on_splits(w, t, gear, dt_s, soe, s, on, h_off / s if off_ok else math.nan, off_ok)
+        pol = self._stop_policy
+        if pol is not None and governor.engine_on and pol.applies(self._speed_mps):
+            keep = pol.keep_on(self._bin, governor.run_s, h_on, h_off, off_ok, s, dt_s)
+            governor.override(keep, dt_s)
+        else:
+            keep = governor.decide_switch(h_on, h_off, off_ok, s, dt_s, ev_max_nm=ev_max, reserve_nm=reserve)
+        if keep:
             return d, split
         return _with_split(d, False, 0.0, te, 0.0, p_off), split
+
+    def _record_on_splits(self, w: float, t: float, gear: int, dt_s: float, soe: float, s: float, on: MapSplit,
+                          p_off_w: float, off_ok: bool) -> None:
+        """``stop_policy.learn``: the map rule's engine-on split at each of the policy's s nodes (this step's own
+        where it has none there), its fuel power and battery chemical power."""
+        assert self.stop_recorder is not None
+        fuel_w, battery_w = [], []
+        for sj in self.s0 * S_NODES_REL:
+            oj = self.map_rule.step(w, t, gear, dt_s, soe, float(sj), False)
+            if not math.isfinite(oj.hamiltonian_g):
+                oj, sj = on, s
+            fuel_w.append(oj.fuel_g * self._lhv / dt_s)
+            battery_w.append((oj.hamiltonian_g - oj.fuel_g) * self._lhv / dt_s / sj)
+        self.stop_recorder.traction(self._bin, p_off_w, off_ok, fuel_w, battery_w)
 
     def _guard_demand(self, d: OneStepDecision, w: float, t: float, dt_s: float, plant_p_hi: float,
                       was_on: bool) -> OneStepDecision | None:

@@ -290,6 +290,21 @@ class StartGovernor:
         self.accept()
         return on
 
+    def override(self, on: bool, dt: float) -> None:
+        """Make the pending state the one that ``on`` leads to from the present state: a decision made outside the
+        switching rule (``stop_policy.StopPolicy``), in place of the last ``decide`` / ``decide_switch``. The start
+        count and the run timer follow; the accumulator is cleared; the run-length averages are left as they are."""
+        st, out = self._state, self._out
+        out[:] = st
+        run_s = st[ST_RUN_S]
+        if bool(on) != bool(st[ST_ON]):
+            if on:
+                out[ST_STARTS] += 1.0
+            out[ST_ON] = 1.0 if on else 0.0
+            run_s = 0.0
+        out[ST_RUN_S] = (run_s if math.isfinite(run_s) else 1e9) + dt
+        out[ST_ACC_J] = 0.0
+
     def commit(self, on: bool, dt: float) -> None:
         """Record this step's engine state (decisions made without the governor: fallback, plan)."""
         st = self._state
