@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from hev_ems_ros.core.cycles import compute_demand
+from hev_ems_ros.core.errors import UserError
 from hev_ems_ros.core.online_eval import simulate_online
 from hev_ems_ros.core.strategies import stop_policy as sp
 from hev_ems_ros.core.strategies.adaptive import OnlineEms, validate_params
@@ -112,7 +113,8 @@ def test_the_ems_learns_one_policy_per_parameter_set(sdp_ems, vehicle):
     pol = ems._stop_policy
     assert pol is not None and np.allclose(pol.s_nodes, ems.s0 * sp.S_NODES_REL)
     assert pol.min_speed_mps == pytest.approx(50 / 3.6)
-    assert OnlineEms(vehicle, "adaptive", {"stop_policy": "sdp"})._stop_policy is None  # rule analytical: none
+    with pytest.raises(UserError, match="stop_policy: sdp needs rule map"):
+        OnlineEms(vehicle, "adaptive", {"stop_policy": "sdp"})
     assert OnlineEms(vehicle, "adaptive", {"rule": "map", "stop_policy": "sdp", "start_governor": False}
                      )._stop_policy is None
 

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 from hev_ems_ros.core import ems_family as fam  # noqa: E402
 from hev_ems_ros.core.strategies import adaptive, stop_policy  # noqa: E402
 from hev_ems_ros.core.strategies.pmp import OneStepDecision  # noqa: E402
-from hev_ems_ros.core.strategies.start_governor import ST_ACC_J, ST_ON, ST_RUN_S, ST_STARTS, StartGovernor  # noqa: E402
+from hev_ems_ros.core.strategies.start_governor import StartGovernor  # noqa: E402
 from hev_ems_ros.core.strategies.stop_policy import StopPolicy, demand_bin  # noqa: E402
 
 CFG: dict[str, Any] = {"active": False, "vmin_mps": 0.0, "vmax_mps": math.inf, "starts": True,
@@ -88,10 +88,8 @@ StartGovernor.decide_switch = _decide_switch  # type: ignore[method-assign]
 def _policy_switch(gov: StartGovernor, pol: StopPolicy, x: int, h_on: float, h_off: float, off_ok: bool, s: float,
                    dt: float) -> bool:
     """Starts and stops by the SDP (the product, ``stop_policy.StopPolicy.keep_on``, makes stops only)."""
-    st, out = gov._state, gov._out
-    out[:] = st
-    was_on = st[ST_ON] != 0.0
-    run_s = st[ST_RUN_S]
+    was_on = gov.engine_on
+    run_s = gov.run_s
     m_on, m_off = pol.min_on_steps, pol.min_off_steps
     run = m_off if not math.isfinite(run_s) else min(int(round(run_s / dt)), m_on if was_on else m_off)
     if (was_on and run < m_on) or not off_ok:
@@ -108,13 +106,7 @@ def _policy_switch(gov: StartGovernor, pol: StopPolicy, x: int, h_on: float, h_o
                     + g * pol.value(s, x, pol.engine_state(True, 1)))
             q_off = h_off * dt + g * pol.value(s, x, pol.engine_state(False, min(run + 1, m_off)))
         want = q_on < q_off
-    if want != was_on:
-        if want:
-            out[ST_STARTS] += 1.0
-        out[ST_ON] = 1.0 if want else 0.0
-        run_s = 0.0
-    out[ST_RUN_S] = (run_s if math.isfinite(run_s) else 1e9) + dt
-    out[ST_ACC_J] = 0.0
+    gov.override(want, dt)
     return want
 
 

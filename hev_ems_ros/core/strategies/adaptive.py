@@ -547,6 +547,8 @@ class OnlineEms:
         if tgt != 0.0 and not self._soe_lo <= tgt <= self._soe_hi:
             problems.append(f"soe_target: {tgt:g} is outside the battery's soe_limits "
                             f"[{self._soe_lo:g}, {self._soe_hi:g}]")
+        if merged["stop_policy"] == "sdp" and merged["rule"] != "map":
+            problems.append(f"stop_policy: sdp needs rule map (rule is {merged['rule']})")
         if problems:
             raise UserError("EMS parameters: " + "; ".join(problems))
         self.params = merged
