@@ -35,7 +35,9 @@ own sensitivity G (the loop gain E_max / (G tau)) and the same loop. Where the s
 state it switches on the map rule's Hamiltonians on traction steps (``OnlineEms._map_switch``: H_on the map rule
 with the engine on, H_off pure electric on the true maps), s0 is the analytical rule's and G that of the EMS as it
 runs (``governed_sensitivity``: map split and governor on the synthetic trips); else s0 and G are the map rule's
-own (``map_rule_s0``, ``map_rule_sensitivity_w``; ``OnlineEms._map_tuning``).
+own (``map_rule_s0``, ``map_rule_sensitivity_w``; ``OnlineEms._map_tuning``). With ``rule: map`` and the start
+governor, ``stop_policy: sdp`` hands the stop decision above a speed to a learned stochastic DP (``stop_policy.py``;
+an option, not the default).
 
 Demand guard (``plant_window.demand_guard``, both rules): an engine-on traction split whose TRUE battery
 power (machine map, accessories, and the cranking power when this step is a start) is beyond the plant's
@@ -623,17 +625,19 @@ class OnlineEms:
         self._stop_policy = self._stop_policies[key]
 
     def _run_state(self) -> tuple:
-        gov = self.governor.__dict__ if self.governor is not None else {}
-        arrays = {k: gov[k].copy() for k in ("_state", "_out") if k in gov}
+        """What a run changes (``reset``, ``decide``): the loop's integral, s, step count and target, the governor's
+        state; before the first ``reset`` some of it is not there yet."""
+        gov = self.governor
+        engine = (gov._state.copy(), gov._out.copy()) if gov is not None else None
         return (getattr(self, "integral", 0.0), getattr(self, "s", self.s0), getattr(self, "steps", 0),
-                getattr(self, "soe_target", None), arrays)
+                getattr(self, "soe_target", None), engine)
 
     def _restore_run_state(self, saved: tuple) -> None:
-        self.integral, self.s, self.steps, target, arrays = saved
+        self.integral, self.s, self.steps, target, engine = saved
         if target is not None:
             self.soe_target = target
-        for k, v in arrays.items():
-            getattr(self.governor, k)[:] = v
+        if engine is not None and self.governor is not None:
+            self.governor._state[:], self.governor._out[:] = engine
 
     def _map_tuning(self, governed: bool) -> None:
         """``rule: map``: its rule (``map_rule.MapRule``), s0 and loop sensitivity G (``map_s0``,
@@ -728,9 +732,9 @@ class OnlineEms:
 
     def decide(self, step: int, dt_s: float, shaft_speed_radps: float, shaft_torque_nm: float, gear: int,
                soe: float, vehicle_speed_mps: float = 0.0, vehicle_accel_mps2: float = 0.0) -> Decision:
-        """The split for this step from this step's message only (vehicle speed/accel are not used):
-        validation, ``update_factor``, the PMP rule (``ScalarPmpRule.decide``) in the plant's battery
-        window, ``_status``."""
+        """The split for this step from this step's message only: validation, ``update_factor`` (the vehicle
+        speed enters the SoE target and the gain), the PMP rule (``ScalarPmpRule.decide``) in the plant's battery
+        window, ``_status``. The vehicle acceleration is used by ``stop_policy: sdp`` alone (its demand bin)."""
         w, t, soe_f = shaft_speed_radps, shaft_torque_nm, soe
         gov = self.governor
         if not self._valid(dt_s, w, t, gear, soe_f):
