@@ -425,3 +425,22 @@ def test_ros2_run_lookup_in_the_installed_prefix(pkg, exe, ros_child_env):
     out = subprocess.run([str(exe_path), "--help"], env=ros_child_env, capture_output=True, text=True,
                          timeout=60, check=False)
     assert out.returncode == 0 and "usage" in out.stdout
+
+
+def test_stop_policy_set_at_run_time_through_the_node(rclpy_context, vehicle):
+    """``stop_policy: sdp`` as a ROS parameter: refused with the reason under rule analytical; with rule map the
+    node's EMS learns its stop policy."""
+    from rclpy.parameter import Parameter
+
+    from hev_ems_ros.ros.ems_node import EmsNode
+
+    node = EmsNode(context=rclpy_context, vehicle=vehicle)
+    try:
+        refused = node.set_parameters([Parameter("stop_policy", value="sdp")])[0]
+        assert not refused.successful and "stop_policy: sdp needs rule map" in refused.reason
+        assert node.core.params["stop_policy"] == "governor"
+        assert node.set_parameters([Parameter("rule", value="map")])[0].successful
+        assert node.set_parameters([Parameter("stop_policy", value="sdp")])[0].successful
+        assert node.core.params["stop_policy"] == "sdp" and node.core._stop_policy is not None
+    finally:
+        node.destroy_node()
