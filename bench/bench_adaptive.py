@@ -20,12 +20,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from hev_ems_ros.cli.run import parse_params
 from hev_ems_ros.core.cycles import compute_demand, load_cycle
+from hev_ems_ros.core.errors import UserError
 from hev_ems_ros.core.online_eval import simulate_online
 from hev_ems_ros.core.strategies.adaptive import OnlineEms
 from hev_ems_ros.core.vehicle import load_vehicle
@@ -46,12 +47,10 @@ def main() -> int:
                     help="percentiles of each step's fastest decision over the repeats (load-robust)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    params: dict = {"rule": args.rule}
-    for item in args.param:
-        name, eq, value = item.partition("=")
-        if not eq:
-            ap.error(f"--param {item!r}: expected NAME=VALUE")
-        params[name] = yaml.safe_load(value)
+    try:
+        params: dict = {"rule": args.rule, **parse_params(args.param)}
+    except UserError as exc:
+        ap.error(str(exc))
     problems = OnlineEms.validate_params(params)
     if problems:
         ap.error("--param: " + "; ".join(problems))

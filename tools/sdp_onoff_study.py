@@ -72,8 +72,7 @@ def _gov_decide(self, w, t, gear, s, window, dt):
     d = _orig_gov_decide(self, w, t, gear, s, window, dt)
     if t > 0.0 and w > 0.0 and gear > 0 or not _free(self):  # traction steps: through _map_switch
         return d
-    f_idle = float(self.vehicle.engine.fuel_rate_gps(max(w, self.vehicle.engine.idle_speed_radps), 0.0)) * self.lhv
-    on = _policy_switch(self, CTX["pol"], demand_bin(CTX["v"], CTX["a"]), f_idle, 0.0, True, s, dt)
+    on = _policy_switch(self, CTX["pol"], demand_bin(CTX["v"], CTX["a"]), self.idle_fuel_w(w), 0.0, True, s, dt)
     if on == d.engine_on:
         return d
     return OneStepDecision(on, 0.0, d.motor_torque_nm, d.brake_torque_nm, d.battery_power_fit_w,

@@ -70,7 +70,7 @@ from .plant_window import battery_power_window, demand_guard, off_split_window, 
 from .pmp import OneStepDecision, ScalarPmpRule, SoeModel, decide_steps, prepare_steps, solve_equivalence_factor
 from .rule import larger_root, limits_one
 from .start_governor import StartGovernor
-from .stop_policy import S_NODES_REL, CostRecorder, StopPolicy, demand_bin
+from .stop_policy import S_NODES_REL, CostRecorder, StopPolicy, demand_bin, learn
 
 if TYPE_CHECKING:
     from .map_rule import MapSplit
@@ -616,11 +616,9 @@ class OnlineEms:
             return
         key = tuple(sorted(self.params.items()))
         if key not in self._stop_policies:
-            from . import stop_policy
-
             saved = self._run_state()
-            self._stop_policies[key] = stop_policy.learn(self, float(self.params["sdp_start_cost_factor"]),
-                                                         float(self.params["sdp_min_speed_kmh"]) / 3.6)
+            self._stop_policies[key] = learn(self, float(self.params["sdp_start_cost_factor"]),
+                                             float(self.params["sdp_min_speed_kmh"]) / 3.6)
             self._restore_run_state(saved)
         self._stop_policy = self._stop_policies[key]
 
@@ -804,17 +802,16 @@ class OnlineEms:
         if governor is None:
             return self.rule.decide_step(w, t, gear, s, self.onoff, window)
         d = governor.decide(w, t, gear, s, window, dt_s)
-        if t > 0.0 and w > 0.0 and gear > 0 or (self._stop_policy is None and self.stop_recorder is None):
+        if t > 0.0 and w > 0.0 and gear > 0:
             return d
         # braking and standstill: the engine on costs its idle fuel (the split is the same either way)
-        pol = self._stop_policy
-        decides = pol is not None and governor.engine_on and pol.applies(self._speed_mps)
-        if not decides and self.stop_recorder is None:
+        pol = self._policy_stop(governor)
+        if pol is None and self.stop_recorder is None:
             return d
-        idle_w = float(self.vehicle.engine.fuel_rate_gps(max(w, self._w_idle), 0.0)) * self._lhv
+        idle_w = governor.idle_fuel_w(w)
         if self.stop_recorder is not None:
             self.stop_recorder.idle(self._bin, idle_w)
-        if pol is None or not decides:
+        if pol is None:
             return d
         on = pol.keep_on(self._bin, governor.run_s, idle_w, 0.0, True, s, dt_s)
         governor.override(on, dt_s)
@@ -867,9 +864,9 @@ class OnlineEms:
             ev_max, reserve = k * te_batt, governor.road_load_nm(w, gear, accel)
         h_on = on.hamiltonian_g * self._lhv / dt_s
         if self.stop_recorder is not None:
-            self._record_on_splits(w, t, gear, dt_s, soe, s, on, h_off / s if off_ok else math.nan, off_ok)
-        pol = self._stop_policy
-        if pol is not None and governor.engine_on and pol.applies(self._speed_mps):
+            self._record_on_splits(w, t, gear, dt_s, soe, s, on, h_off / s, off_ok)
+        pol = self._policy_stop(governor)
+        if pol is not None:
             keep = pol.keep_on(self._bin, governor.run_s, h_on, h_off, off_ok, s, dt_s)
             governor.override(keep, dt_s)
         else:
@@ -877,6 +874,11 @@ class OnlineEms:
         if keep:
             return d, split
         return _with_split(d, False, 0.0, te, 0.0, p_off), split
+
+    def _policy_stop(self, governor: StartGovernor) -> StopPolicy | None:
+        """The stop policy where it decides this step (``stop_policy: sdp``, engine on, above its speed), else None."""
+        pol = self._stop_policy
+        return pol if pol is not None and governor.engine_on and pol.applies(self._speed_mps) else None
 
     def _record_on_splits(self, w: float, t: float, gear: int, dt_s: float, soe: float, s: float, on: MapSplit,
                           p_off_w: float, off_ok: bool) -> None:

@@ -254,6 +254,11 @@ class StartGovernor:
         st = self.start
         return 0.0 if st is None else self.lhv * st.fuel_g + s * st.electric_energy_j
 
+    def idle_fuel_w(self, w: float) -> float:
+        """Fuel power of the engine on at zero torque at shaft speed ``w`` (at least idle speed), W."""
+        eng = self.vehicle.engine
+        return float(eng.fuel_rate_gps(max(w, eng.idle_speed_radps), 0.0)) * self.lhv
+
     def road_load_nm(self, w: float, gear: int, accel_mps2: float = 0.0) -> float:
         """Shaft torque that holds the present speed (accelerating at ``accel_mps2``) in ``gear`` at shaft speed
         ``w`` (``reserve_torque_nm``)."""
