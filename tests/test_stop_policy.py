@@ -132,6 +132,7 @@ def test_learning_mid_run_keeps_the_run_state(sdp_ems, vehicle, nedc):
     first = ems._stop_policy
     ems.set_params({"sdp_min_speed_kmh": 60.0})
     assert ems._stop_policy is not first and ems._stop_policy.min_speed_mps == pytest.approx(60 / 3.6)
+    # exact on purpose: the run state is copied out and back, not recomputed
     assert (ems.integral, ems.s, ems.steps, ems.governor.engine_on, ems.governor.run_s,
             ems.governor.starts) == before
     ems.set_params({"sdp_min_speed_kmh": 50.0})
