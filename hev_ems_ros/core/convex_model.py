@@ -45,6 +45,15 @@ it stays convex and the convex program stays a convex program (one cone per piec
   (least squares of the max over the whole range; the single quadratic when that is better). Maps
   with a full-load enrichment knee (the Insight: linear to ~70 % load, then steep) are far from one
   parabola. ``"quadratic"``: the paper's Eq. 25.
+- ``fuel_fit="envelope"`` (no fitting error where the map is convex; docs/CONVEX_MODEL_GAP.md "The convex
+  envelope"): at each speed node the LOWER CONVEX ENVELOPE of the true fuel power over [0, T_max(w)], as
+  linear pieces (c2 = 0), one per interval between the fuel map's own torque nodes (``fuel_envelope_pieces``).
+  The map is bilinear, so at a fixed speed it is linear between those nodes and the envelope is exact wherever
+  the map is convex (its knees included, where the quadratic fits cut corners); over a non-convex stretch it is
+  the chord. Common knots at every node keep the pieces' meaning when interpolated in w (a convex combination
+  of convex pieces: still convex, never above the nodes' envelopes). The command name ``envelope``
+  (``fit_pair``) pairs it with ``two_branch_offset``: the machine's P_e is concave at small torque on some
+  machines (efficiency rising with |T|), so its envelope would bridge exactly where pure-electric driving sits.
 - ``"max3"`` / ``"max4"`` (both fits): the max of K = 3 / 4 convex quadratics, least squares of the max
   (``piecewise_fit.fit_max_of_k_quadratics``); electric: K pieces in all over [T_min, T_max], the two
   next to T_e = 0 through the origin. Measured against the two branches (tools/convex_pieces_gap.py,
@@ -459,15 +468,18 @@ def _machine_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[n
     return torques, power
 
 
-FITS = ("quadratic", "two_branch", "two_branch_offset")  # the fits of the commands (``hev-ems fit/solve --fit``)
+FITS = ("quadratic", "two_branch", "two_branch_offset", "envelope")  # the fits of the commands (``--fit``)
 # electric-only fits: with one of them as a command's ``--fit`` the fuel fit is the two-branch one (``fit_pair``)
 OFFSET_FITS = ("two_branch_offset",)
+# fuel-only fits: as a command's ``--fit`` it goes with the offset electric fit (``fit_pair``, module docstring)
+FUEL_ONLY_FITS = ("envelope",)
 # "maxK": max of K convex quadratics by least squares (piecewise_fit.py); electric: K pieces in all, the two
 # next to T_e = 0 through the origin. Measured, not adopted (docs/CONVEX_MODEL_GAP.md, "K pieces";
 # tools/convex_pieces_gap.py); ``fit_convex_model`` takes them, the commands do not.
 K_PIECE_FITS = ("max3", "max4")
 ALL_FITS = FITS + K_PIECE_FITS
 FUEL_FITS = tuple(f for f in ALL_FITS if f not in OFFSET_FITS)
+ELECTRIC_FITS = tuple(f for f in ALL_FITS if f not in FUEL_ONLY_FITS)
 PIECES_OF_FIT = {"quadratic": 1, "two_branch": 2, "two_branch_offset": 2, "max3": 3, "max4": 4}
 DEFAULT_FUEL_FIT = "two_branch"  # better than the paper's "quadratic" on every case measured: docs/CONVEX_MODEL_GAP.md
 DEFAULT_ELECTRIC_FIT = "two_branch"
@@ -475,10 +487,15 @@ DEFAULT_ELECTRIC_FIT = "two_branch"
 
 def fit_pair(fit: str) -> tuple[str, str]:
     """(fuel_fit, electric_fit) of one fit name as the commands take it (``--fit``): the name for both, except an
-    electric-only fit (``OFFSET_FITS``), which goes with the two-branch fuel fit."""
+    electric-only fit (``OFFSET_FITS``), which goes with the two-branch fuel fit, and the fuel envelope
+    (``FUEL_ONLY_FITS``), which goes with the offset electric fit."""
     if fit not in ALL_FITS:
         raise UserError(f"fit must be one of {', '.join(ALL_FITS)}, got {fit!r}")
-    return ("two_branch", fit) if fit in OFFSET_FITS else (fit, fit)
+    if fit in OFFSET_FITS:
+        return "two_branch", fit
+    if fit in FUEL_ONLY_FITS:
+        return fit, OFFSET_FITS[0]
+    return fit, fit
 
 
 def fit_named(vehicle: Vehicle, fit: str | None = None, soe_ref: float = 0.5) -> ConvexModel:
@@ -501,6 +518,48 @@ def _branch_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[np
     return t_gen, mach.electric_power_w(ww, t_gen), t_mot, mach.electric_power_w(ww, t_mot)
 
 
+def lower_envelope_at(x: np.ndarray, y: np.ndarray, x_query: np.ndarray) -> np.ndarray:
+    """The lower convex envelope of the points (``x`` ascending, ``y``) at ``x_query``: the largest convex function
+    below every point, linear between its vertices and extended linearly beyond the end points (monotone chain)."""
+    hx: list[float] = []
+    hy: list[float] = []
+    for xi, yi in zip(x.tolist(), y.tolist()):
+        # drop the last vertex while it is not strictly below the chord from the one before it to this point
+        while len(hx) >= 2 and (hx[-1] - hx[-2]) * (yi - hy[-2]) <= (hy[-1] - hy[-2]) * (xi - hx[-2]):
+            hx.pop()
+            hy.pop()
+        hx.append(xi)
+        hy.append(yi)
+    if len(hx) == 1:
+        return np.full(np.shape(x_query), hy[0])
+    vx, vy = np.asarray(hx), np.asarray(hy)
+    q = np.asarray(x_query, dtype=float)
+    out = np.interp(q, vx, vy)
+    lo, hi = q < vx[0], q > vx[-1]
+    out[lo] = vy[0] + (q[lo] - vx[0]) * (vy[1] - vy[0]) / (vx[1] - vx[0])
+    out[hi] = vy[-1] + (q[hi] - vx[-1]) * (vy[-1] - vy[-2]) / (vx[-1] - vx[-2])
+    return out
+
+
+def fuel_envelope_pieces(vehicle: Vehicle, w: np.ndarray) -> np.ndarray:
+    """``fuel_fit="envelope"`` (module docstring): per speed node ``w`` the lower convex envelope of the true fuel
+    power over [0, T_max(w)], evaluated at the knots 0 and the fuel map's torque nodes (beyond T_max(w) the last
+    segment extended), as one linear piece per interval between knots: pieces (knots - 1, nodes, 3), c2 = 0."""
+    eng = vehicle.engine
+    nodes = np.asarray(eng.fuel_map.y, dtype=float)
+    knots = np.unique(np.concatenate([[0.0], nodes[nodes > 0.0]]))
+    w_eng = np.clip(w, eng.idle_speed_radps, eng.max_speed_radps)
+    t_max = np.maximum(eng.max_torque_nm(w_eng), 0.0)
+    values = np.empty((w.size, knots.size))
+    for i in range(w.size):
+        t = np.unique(np.concatenate([knots[knots < t_max[i]], [t_max[i]]]))
+        p = eng.fuel_lhv_j_per_g * eng.fuel_rate_gps(np.full(t.shape, w_eng[i]), t)
+        values[i] = lower_envelope_at(t, p, knots)
+    slope = np.diff(values, axis=1) / np.diff(knots)[None, :]
+    c0 = values[:, :-1] - slope * knots[None, :-1]
+    return np.ascontiguousarray(np.stack([c0.T, slope.T, np.zeros_like(c0.T)], axis=-1))
+
+
 def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100, n_torques: int = 50,
                      fuel_fit: str = DEFAULT_FUEL_FIT, electric_fit: str = DEFAULT_ELECTRIC_FIT) -> ConvexModel:
     """Fit Eq. 25-26 on the vehicle's maps and freeze the battery at ``soe_ref`` (Eq. 22-23).
@@ -512,7 +571,7 @@ def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100
         raise UserError(f"soe_ref must be a number in [0, 1], got {soe_ref!r}")
     if int(n_speeds) < 2 or int(n_torques) < 3:
         raise UserError(f"need n_speeds >= 2 and n_torques >= 3, got {n_speeds} and {n_torques}")
-    for name, value, allowed in (("fuel_fit", fuel_fit, FUEL_FITS), ("electric_fit", electric_fit, ALL_FITS)):
+    for name, value, allowed in (("fuel_fit", fuel_fit, FUEL_FITS), ("electric_fit", electric_fit, ELECTRIC_FITS)):
         if value not in allowed:
             raise UserError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
     w = speed_grid(vehicle, int(n_speeds))
@@ -524,6 +583,8 @@ def fit_convex_model(vehicle: Vehicle, soe_ref: float = 0.5, n_speeds: int = 100
         fuel_pieces = fit_max_of_two_quadratics(t_eng, p_fuel)
     elif fuel_fit == "quadratic":
         fuel_pieces = a[None]
+    elif fuel_fit == "envelope":
+        fuel_pieces = fuel_envelope_pieces(vehicle, w)
     else:
         fuel_pieces = fit_max_of_k_quadratics(t_eng, p_fuel, PIECES_OF_FIT[fuel_fit])
     if electric_fit == "two_branch":
@@ -651,7 +712,8 @@ def model_or_fit(vehicle: Vehicle, model: ConvexModel | None) -> tuple[ConvexMod
     return model, time.perf_counter() - t0
 
 
-__all__ = ["ALL_FITS", "COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "FITS", "FUEL_FITS",
+__all__ = ["ALL_FITS", "COEFFICIENT_NAMES", "DEFAULT_ELECTRIC_FIT", "DEFAULT_FUEL_FIT", "ELECTRIC_FITS", "FITS",
+           "FUEL_FITS", "FUEL_ONLY_FITS", "fuel_envelope_pieces", "lower_envelope_at",
            "K_PIECE_FITS", "OFFSET_FITS", "ConvexModel", "FitReport", "model_or_fit", "electric_power_of_pieces",
            "fit_convex_model", "fit_max_of_k_quadratics", "fit_offset_branches", "fit_pair",
            "fit_max_of_two_quadratics", "fit_quadratic_nonneg", "fit_quadratic_origin_nonneg", "fit_report",

@@ -362,6 +362,9 @@ def build_problem(data: StepData, model: ConvexModel, soe0: float, soe_target: f
         fuel = cp.sum(cp.multiply(dt * ps / J_SCALE_J, pf))
         for piece in range(fp.shape[0]):
             qf = pf - fp[piece, 0] / ps - cp.multiply(fp[piece, 1] * ts / ps, ti)
+            if not np.any(fp[piece, 2]):  # a linear piece (the envelope fit's): a linear inequality, no cone
+                cones[f"fuel_power_{piece}"] = qf >= 0.0
+                continue
             uf = cp.multiply(np.sqrt(fp[piece, 2] / ps) * ts, ti)
             cones[f"fuel_power_{piece}"] = cp.SOC(qf + 1.0, cp.vstack([2.0 * uf, qf - 1.0]), axis=0)
     tb = data.shaft_torque_nm / ts - data.k_em * te - cp.multiply(c, ti)  # friction brake, scaled
@@ -369,6 +372,9 @@ def build_problem(data: StepData, model: ConvexModel, soe0: float, soe_target: f
     # P_e >= b0 + b1 T_e + b2 T_e^2 for every piece (scaled):  q1 = P_e - b0 - b1 T_e >= (sqrt(b2) T_e)^2
     for j in range(ep.shape[0]):
         q1 = pe - ep[j, 0] / ps - cp.multiply(ep[j, 1] * ts / ps, te)
+        if not np.any(ep[j, 2]):  # a linear piece: a linear inequality
+            cones["machine_power" if j == 0 else f"machine_power_{j}"] = q1 >= 0.0
+            continue
         u1 = cp.multiply(np.sqrt(ep[j, 2] / ps) * ts, te)
         cones["machine_power" if j == 0 else f"machine_power_{j}"] = cp.SOC(q1 + 1.0, cp.vstack([2.0 * u1, q1 - 1.0]),
                                                                               axis=0)

@@ -58,6 +58,9 @@ PREP_COLUMNS = 13
 # + (eps + s zeta) T_e^2 on [x_lo, x_hi]
 IV_X_LO, IV_X_HI, IV_ALPHA, IV_GAMMA, IV_EPS, IV_BETA, IV_DELTA, IV_ZETA = range(8)
 IV_COLUMNS = 8
+# while ``prepare_step`` merges intervals: the active fuel / electric piece of each, in the columns its coefficients
+# then overwrite
+IV_FUEL_PIECE, IV_ELEC_PIECE = IV_ALPHA, IV_GAMMA
 
 _njit = numba.njit(cache=True, nogil=True)
 
@@ -270,19 +273,30 @@ def prepare_step(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi
             bps[j] = bps[j - 1]
             j -= 1
         bps[j] = x
-    # the non-empty intervals in order (a step with lo == hi keeps its first, empty, one)
+    # the non-empty intervals in order (a step with lo == hi keeps its first, empty, one), neighbours with the same
+    # active piece pair merged (many pieces, e.g. the envelope fit's, cross outside the ranges where they are active)
     m = 0
+    f_prev, e_prev = -1, -1
     for i in range(n - 1):
         if bps[i + 1] > bps[i]:
+            mid = 0.5 * (bps[i] + bps[i + 1])
+            f = _active_piece(fuel, np.minimum(t_dem - k * mid, ti_max))
+            e = _active_piece(elec, mid)
+            if m > 0 and f == f_prev and e == e_prev:
+                iv[m - 1, IV_X_HI] = bps[i + 1]
+                continue
             iv[m, IV_X_LO], iv[m, IV_X_HI] = bps[i], bps[i + 1]
+            iv[m, IV_FUEL_PIECE], iv[m, IV_ELEC_PIECE] = f, e
+            f_prev, e_prev = f, e
             m += 1
     if m == 0:
         iv[0, IV_X_LO], iv[0, IV_X_HI] = bps[0], bps[1]
+        mid = 0.5 * (bps[0] + bps[1])
+        iv[0, IV_FUEL_PIECE] = _active_piece(fuel, np.minimum(t_dem - k * mid, ti_max))
+        iv[0, IV_ELEC_PIECE] = _active_piece(elec, mid)
         m = 1
     for i in range(m):
-        mid = 0.5 * (iv[i, IV_X_LO] + iv[i, IV_X_HI])
-        f = _active_piece(fuel, np.minimum(t_dem - k * mid, ti_max))
-        e = _active_piece(elec, mid)
+        f, e = int(iv[i, IV_FUEL_PIECE]), int(iv[i, IV_ELEC_PIECE])
         c0, c1, c2 = fuel[f, 0], fuel[f, 1], fuel[f, 2]
         iv[i, IV_ALPHA] = c0 + t_dem * (c1 + c2 * t_dem)
         iv[i, IV_GAMMA] = -k * (c1 + 2.0 * c2 * t_dem)
