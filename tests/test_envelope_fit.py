@@ -135,3 +135,28 @@ def test_envelope_pmp_with_battery_losses_is_within_the_target_of_the_dp(name):
         assert sc.feasible and sc.unmet_steps == 0
         fuel = charge_corrected_fuel_g(sc.fuel_g, 0.5, sc.soe_final, v, ref.s_ref)
         assert 100.0 * (fuel - dp) / dp < 0.5, method
+
+
+def test_cli_fit_reports_the_envelope(capsys):
+    """`hev-ems fit --fit envelope`: the pair in JSON, linear pieces; the text table names the chords (the Insight's
+    map is not convex: chords; the default vehicle's is, nearly everywhere: '-' at most speeds)."""
+    import json
+
+    from hev_ems_ros.cli import main
+    from hev_ems_ros.cli.fit import envelope_chords_nm
+
+    assert main(["fit", "--fit", "envelope", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["fit"]["fuel_fit"] == "envelope" and out["fit"]["electric_fit"] == "two_branch_offset"
+    pieces = np.array(out["model"]["fuel_pieces"])
+    assert pieces.shape[0] > 10 and not np.any(pieces[:, :, 2])
+    assert main(["fit", "--fit", "envelope"]) == 0
+    assert "chords over Nm" in capsys.readouterr().out
+    m = fit_named(load_vehicle(), "envelope")
+    mid = int(np.argmin(np.abs(m.speeds_radps - 300.0)))
+    assert envelope_chords_nm(m, mid) == []
+    if INSIGHT.is_file():
+        mi = fit_named(load_vehicle(INSIGHT), "envelope")
+        node = int(np.argmin(np.abs(mi.speeds_radps - 300.0)))
+        chords = envelope_chords_nm(mi, node)
+        assert chords and all(0.0 <= a < b <= mi.engine_torque_max_nm[node] + 1e-9 for a, b in chords)

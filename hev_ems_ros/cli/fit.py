@@ -40,6 +40,8 @@ FIT_DESCRIPTIONS = {
     ("fuel", "quadratic"): "one quadratic per speed, P_fuel = a0 + a1 T_i + a2 T_i^2 (the paper's Eq. 25)",
     ("fuel", "two_branch"): "max of two convex quadratics per speed, P_fuel = max(q1, q2), "
                             "q = c0 + c1 T_i + c2 T_i^2 (q1 fitted at low, q2 at high torque)",
+    ("fuel", "envelope"): "the true map's lower convex envelope per speed, linear between the map's torque nodes "
+                          "(P_fuel = max of lines; exact where the map is convex)",
     ("electric", "quadratic"): "one quadratic per speed, P_e = b0 + b1 T_e + b2 T_e^2 (the paper's Eq. 26)",
     ("electric", "two_branch"): "max of a generating and a motoring quadratic through the origin per speed, "
                                 "P_e = max(q_gen, q_mot), q = c1 T_e + c2 T_e^2",
@@ -64,8 +66,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help=f"{VEHICLE_SPEC_HELP} (default: default)")
     p.add_argument("--fit", choices=FITS, default=None,
                    help="model of both fuel and electric power: two_branch (max of two convex quadratics per "
-                   "speed), quadratic (the paper's single quadratic) or two_branch_offset (two_branch fuel; electric "
-                   "branches with a shared offset and P_e(0) = 0, measured, not the default); default: the model's "
+                   "speed), quadratic (the paper's single quadratic), two_branch_offset (two_branch fuel; electric "
+                   "branches with a shared offset and P_e(0) = 0, measured, not the default) or envelope (the fuel "
+                   "map's lower convex envelope, with two_branch_offset electric); default: the model's "
                    "default "
                    f"(fuel {DEFAULT_FUEL_FIT}, electric {DEFAULT_ELECTRIC_FIT})")
     p.add_argument("--soe-ref", type=float, default=0.5, metavar="SOE",
@@ -112,6 +115,33 @@ def fuel_crossings(model: ConvexModel) -> list[list[float] | None]:
     return piece_crossings_nm(model.fuel_pieces, np.zeros_like(model.engine_torque_max_nm), model.engine_torque_max_nm)
 
 
+def envelope_chords_nm(model: ConvexModel, node: int) -> list[tuple[float, float]]:
+    """The engine-torque spans in [0, T_max] where the envelope fit at speed node ``node`` is a chord over the map
+    (two or more neighbouring pieces on one line: the map is not convex there), N m."""
+    fp = model.fuel_pieces[:, node, :2]
+    t_max = float(model.engine_torque_max_nm[node])
+    groups: list[list[int]] = []
+    for j in range(fp.shape[0]):
+        if groups and np.allclose(fp[j], fp[groups[-1][0]], rtol=1e-9, atol=1e-9):
+            groups[-1].append(j)
+        else:
+            groups.append([j])
+
+    def cross(a: np.ndarray, b: np.ndarray) -> float:
+        return float(-(b[0] - a[0]) / (b[1] - a[1])) if b[1] != a[1] else float("nan")
+
+    out = []
+    for g, members in enumerate(groups):
+        if len(members) < 2:
+            continue
+        lo = 0.0 if g == 0 else cross(fp[groups[g - 1][0]], fp[members[0]])
+        hi = t_max if g == len(groups) - 1 else cross(fp[members[0]], fp[groups[g + 1][0]])
+        lo, hi = max(lo, 0.0), min(hi, t_max)
+        if hi > lo:
+            out.append((lo, hi))
+    return out
+
+
 def format_table(model: ConvexModel, report: FitReport, paper: FitReport | None = None,
                  rows: int = TABLE_ROWS) -> str:
     """The model actually used, per shown speed, with its max relative error; ``paper``: the paper quadratic's
@@ -133,7 +163,16 @@ def format_table(model: ConvexModel, report: FitReport, paper: FitReport | None 
                 + _render(table))
     out = []
     fp = model.fuel_pieces
-    if fp.shape[0] == 1:
+    if model.fuel_fit == "envelope":
+        f_head = ["speed rpm", "T_max Nm", "P(0) W", "P(T_max) W", "chords over Nm", "model err %"]
+        f_rows = []
+        for j, i in enumerate(idx):
+            t_max = float(model.engine_torque_max_nm[i])
+            p0, p1 = (float(np.max(fp[:, i, 0] + fp[:, i, 1] * x)) for x in (0.0, t_max))
+            f_rows.append([rpm[j], f"{t_max:.1f}", f"{p0:.1f}", f"{p1:.1f}",
+                           ", ".join(f"{a:.1f}-{b:.1f}" for a, b in envelope_chords_nm(model, i)) or "-",
+                           _fmt_pct(f_err[i])])
+    elif fp.shape[0] == 1:
         f_head = ["speed rpm", "T_max Nm", "a0 W", "a1 W/Nm", "a2 W/Nm2", "model err %"]
         f_rows = [[rpm[j], f"{model.engine_torque_max_nm[i]:.1f}", f"{fp[0, i, 0]:.1f}", f"{fp[0, i, 1]:.2f}",
                    f"{fp[0, i, 2]:.4f}", _fmt_pct(f_err[i])] for j, i in enumerate(idx)]
@@ -151,6 +190,9 @@ def format_table(model: ConvexModel, report: FitReport, paper: FitReport | None 
         f_rows = [r + [_fmt_pct(pf[i])] for r, i in zip(f_rows, idx)]
     cross_note = ("\n  cross at: engine torque(s) where the max changes piece (single: one quadratic at this speed, "
                   "-: one piece over 0..T_max)" if fp.shape[0] == 2 else "")
+    if model.fuel_fit == "envelope":
+        cross_note = (f"\n  {fp.shape[0]} linear pieces, one per interval between the map's torque nodes; chords over: "
+                      "engine torques where the map is not convex and the envelope bridges it (-: the map itself)")
     paper_note = ", paper quadratic err %: the same for the paper's single quadratic (Eq. 25)" if show_paper else ""
     out.append(f"fuel power ({model.fuel_fit}): {FIT_DESCRIPTIONS[('fuel', model.fuel_fit)]}\n"
                f"  T_i engine torque [N m], T_max its limit; c0 [W], c1 [W/(N m)], c2 [W/(N m)^2]{cross_note}\n"
@@ -340,10 +382,14 @@ def run(args: argparse.Namespace) -> int:
                     "fuel": FIT_DESCRIPTIONS[("fuel", model.fuel_fit)],
                     "electric": FIT_DESCRIPTIONS[("electric", model.electric_fit)],
                     "pieces_layout": "fuel_pieces / electric_pieces: [piece][speed node][c0 W, c1 W/(N m), "
-                                     "c2 W/(N m)^2]; electric two_branch: piece 0 generating, 1 motoring; "
+                                     "c2 W/(N m)^2]; electric two_branch: piece 0 generating, 1 motoring; fuel envelope: "
+                                     "piece q linear on the q-th interval between the fuel map's torque nodes; "
                                      "a0..b2: the paper's single quadratics (reference)"},
             "model": model.to_dict(),
-            "fuel_crossing_torque_nm": fuel_crossings(model),
+            "fuel_crossing_torque_nm": fuel_crossings(model) if model.fuel_pieces.shape[0] <= 2 else None,
+            "fuel_envelope_chords_nm": ([[list(c) for c in envelope_chords_nm(model, i)]
+                                         for i in range(model.speeds_radps.size)]
+                                        if model.fuel_fit == "envelope" else None),
             "report": report.to_dict(),
             "report_paper_quadratic": paper.to_dict(),
         }

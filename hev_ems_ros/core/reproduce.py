@@ -176,8 +176,28 @@ def _online_section(online_rows: dict[str, list[dict]]) -> list[str]:
 STAGES_PER_VEHICLE = 3  # the paper's model, the DP grid study, the online EMS (after the cycle solves)
 
 
+def envelope_run(vehicle, run: OfflineRun) -> OfflineRun:
+    """PMP and PMP/CVX of ``run``'s cycle on the envelope model (``--fit envelope``) with the battery losses in the
+    PMP's Hamiltonian (``--battery-losses``): the offline methods that meet issue 10's 0.5 % target."""
+    from .convex_model import fit_named
+
+    return solve_offline(vehicle, run.demand, ("pmp", "cvx"), engine_onoff=True, soe0=run.soe0,
+                         model=fit_named(vehicle, "envelope"), progress=False, pmp_battery_losses=True)
+
+
+def envelope_gap_pct(run: OfflineRun, env: OfflineRun, method: str) -> float | None:
+    """Gap to ``run``'s DP of ``env``'s ``method``, charge-corrected with ``run``'s s_ref (one yardstick)."""
+    from .evaluate import charge_corrected_fuel_g
+
+    if method not in env.runs or "dp" not in run.runs:
+        return None
+    sc, dp = env.runs[method].score, run.runs["dp"].score.fuel_corrected_g
+    fuel = charge_corrected_fuel_g(sc.fuel_g, run.soe0, sc.soe_final, run.vehicle, run.s_ref)
+    return 100.0 * (fuel - dp) / dp
+
+
 def _realistic_section(vehicle, real: dict[str, OfflineRun], paper: dict[tuple[str, bool], OfflineRun],
-                       cycles) -> list[str]:
+                       cycles, envelope: dict[str, OfflineRun]) -> list[str]:
     """The optimum with the vehicle's start model: fuel, starts and gaps per cycle (and the paper's DP)."""
     st = vehicle.start
     md = ["### Realistic: engine start cost and min on/off times (engine on/off)", "",
@@ -186,10 +206,14 @@ def _realistic_section(vehicle, real: dict[str, OfflineRun], paper: dict[tuple[s
           "Start fuel is in the fuel; s_ref is the start-aware PMP's. DP: engine state in the DP state; PMP: "
           "Viterbi over the engine states per s; PMP/CVX: the convex program with that on/off sequence; ECMS: "
           "the same Viterbi on the map-exact Hamiltonians (original maps, no fit; strategies/ecms_starts.py). "
-          "'paper DP, starts paid': the paper-setting DP's controls scored with the start model.", "",
+          "'paper DP, starts paid': the paper-setting DP's controls scored with the start model. 'Envelope + "
+          "losses': PMP and PMP/CVX on the envelope model (the fuel map's lower convex envelope per speed, the "
+          "offset electric fit) with the battery losses in the PMP's Hamiltonian, `hev-ems solve --fit envelope "
+          "--battery-losses` (docs/CONVEX_MODEL_GAP.md, \"The convex envelope\"), corrected with the same s_ref.", "",
           "| cycle | DP L/100km | DP starts | PMP/CVX gap % | PMP gap % | PMP starts | ECMS gap % | ECMS starts | "
+          "envelope + losses: PMP/CVX gap % | PMP gap % | PMP starts | "
           "min-time breaches | paper DP starts | paper DP, starts paid, gap % |",
-          "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     from .evaluate import evaluate
 
     for c in cycles:
@@ -199,16 +223,26 @@ def _realistic_section(vehicle, real: dict[str, OfflineRun], paper: dict[tuple[s
         pdp = paper[(c, True)].runs["dp"]
         paid, _ = evaluate(vehicle, run.demand, pdp.strategy.controls, run.soe0, run.s_ref)
         paid_gap = 100.0 * (paid.fuel_corrected_g - dp.fuel_corrected_g) / dp.fuel_corrected_g
-        def gap(m: str, run: OfflineRun = run) -> str:
-            g = run.gap_to_dp_pct(m)
+        env = envelope[c]
+        breaches += sum(r.score.min_time_violations for r in env.runs.values())
+
+        def fmt(g: float | None) -> str:
             return "failed" if g is None else f"{g:+.3f}"
 
         def starts(m: str, run: OfflineRun = run) -> str:
             return str(run.runs[m].score.engine_starts) if m in run.runs else "-"
 
-        md.append(f"| {c} | {dp.fuel_corrected_l_per_100km:.3f} | {dp.engine_starts} | {gap('cvx')} | {gap('pmp')} | "
-                  f"{starts('pmp')} | {gap('ecms')} | {starts('ecms')} | {breaches} | {pdp.score.engine_starts} | "
-                  f"{paid_gap:+.2f} |")
+        md.append(f"| {c} | {dp.fuel_corrected_l_per_100km:.3f} | {dp.engine_starts} | {fmt(run.gap_to_dp_pct('cvx'))} | "
+                  f"{fmt(run.gap_to_dp_pct('pmp'))} | {starts('pmp')} | {fmt(run.gap_to_dp_pct('ecms'))} | "
+                  f"{starts('ecms')} | {fmt(envelope_gap_pct(run, env, 'cvx'))} | "
+                  f"{fmt(envelope_gap_pct(run, env, 'pmp'))} | {starts('pmp', env)} | {breaches} | "
+                  f"{pdp.score.engine_starts} | {paid_gap:+.2f} |")
+    gaps = {m: [envelope_gap_pct(real[c], envelope[c], m) for c in cycles] for m in ("pmp", "cvx")}
+    worst = {m: max((abs(g) for g in v if g is not None), default=float("nan")) for m, v in gaps.items()}
+    failed = [f"{c}/{m}: {envelope[c].errors[m]}" for c in cycles for m in ("pmp", "cvx") if m in envelope[c].errors]
+    md += ["", f"Largest |gap| to the start-aware DP with the envelope model and the battery losses: PMP "
+           f"{worst['pmp']:.3f} %, PMP/CVX {worst['cvx']:.3f} % (target 0.5 %"
+           + (f"; failed: {'; '.join(failed)}" if failed else "") + ")."]
     return md + [""]
 
 
@@ -381,12 +415,14 @@ def _reproduce(out_dir: Path, vehicles, progress, cycles, grid) -> Path:
                f"![final SoE vs s]({f5.relative_to(out_dir)})", ""]
         # the realistic setting: the vehicle's start model
         real: dict[str, OfflineRun] = {}
+        envelope: dict[str, OfflineRun] = {}
         if realistic_vehicle.start is not None:
             for c in all_cycles:
                 progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: {c}, with start cost")
                 demand = compute_demand(load_cycle(c), realistic_vehicle)
                 real[c] = solve_offline(realistic_vehicle, demand, engine_onoff=True, progress=False)
-            md += _realistic_section(realistic_vehicle, real, runs, all_cycles)
+                envelope[c] = envelope_run(realistic_vehicle, real[c])
+            md += _realistic_section(realistic_vehicle, real, runs, all_cycles, envelope)
         # the online EMS on every cycle (the closed loop's code path: Plant.step + OnlineEms.decide)
         progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: online EMS on every cycle")
         online = _online_rows(vehicle, runs, all_cycles)
@@ -399,6 +435,8 @@ def _reproduce(out_dir: Path, vehicles, progress, cycles, grid) -> Path:
             real_runs = {(c, True): r for c, r in real.items()}
             online_real[name] = _online_rows(realistic_vehicle, real_runs, all_cycles)
             summary["vehicles"][name].update({f"{c}/onoff_start_cost": r.to_dict() for c, r in real.items()})
+            summary["vehicles"][name].update({f"{c}/onoff_start_cost_envelope_losses": {
+                m: envelope_gap_pct(real[c], r, m) for m in ("pmp", "cvx")} for c, r in envelope.items()})
             summary["vehicles"][name]["online_start_cost"] = online_real[name]
     md += _online_section(online_rows)
     if online_real:

@@ -34,11 +34,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from .convex_model import FITS  # the commands' --fit names (fit_pair)
 from .errors import UserError
 
 ONLINE = "online"
 OPTIONS = {"soe0": float, "engine_onoff": bool, "dp_soe_points": int, "fit": str, "duration_s": float}
-FITS = ("two_branch", "quadratic", "two_branch_offset")  # convex_model.FITS; two_branch_offset: fit_pair
 ALLOWED_FAILURES = 0  # LocalCluster: no scheduler-side retry; run_sweep retries a killed case alone
 FIRST_COLUMNS = ("case_id", "vehicle", "cycle", "method", "params", "status", "error", "attempts")
 FIGURES = ("fuel_g", "fuel_l_per_100km", "fuel_corrected_g", "fuel_corrected_l_per_100km", "gap_to_dp_pct",
