@@ -1,9 +1,9 @@
 """Decision compute time of the online EMS (not a test): p50/p99/max of ``OnlineEms.decide`` over whole cycles.
 
 Run: ``cd /work/main && PYTHONPATH=. .venv/bin/python bench/bench_adaptive.py [--cycles nedc,wltc_class3b]
-[--repeat 5] [--rule analytical|map] [--param NAME=VALUE ...] [--json]``. Target: p99 < 50 us. The decision is
+[--repeat 5] [--rule analytical|map] [--fit NAME] [--param NAME=VALUE ...] [--json]``. Target: p99 < 50 us. The decision is
 the numba-compiled PMP rule (``strategies/rule.py``, compiled on first use: the warm-up run is not timed);
-``--rule map`` the map-exact rule.
+``--rule map`` the map-exact rule; ``--fit`` the convex model the EMS decides on (a ``hev-ems fit --fit`` name).
 Each cycle is run ``--repeat`` times in closed loop on the plant (``online_eval.simulate_online``); only
 the ``decide`` calls are timed (perf_counter around each), garbage collector left on, as in the node.
 The load average is printed: on a shared machine other
@@ -25,6 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from hev_ems_ros.cli.run import parse_params
+from hev_ems_ros.core.convex_model import FITS, fit_named
 from hev_ems_ros.core.cycles import compute_demand, load_cycle
 from hev_ems_ros.core.errors import UserError
 from hev_ems_ros.core.online_eval import simulate_online
@@ -41,6 +42,7 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--mode", default="adaptive", choices=("adaptive", "fixed"))
     ap.add_argument("--rule", default="analytical", choices=("analytical", "map"), help="the EMS's decision rule")
+    ap.add_argument("--fit", choices=FITS, default=None, help="the EMS's convex model (default: the default fits)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="an EMS parameter (repeatable), e.g. stop_policy=sdp")
     ap.add_argument("--per-step-min", action="store_true",
@@ -57,13 +59,14 @@ def main() -> int:
     vehicles = [load_vehicle()] + ([load_vehicle(INSIGHT)] if INSIGHT.is_file() else [])
     rows = []
     for vehicle in vehicles:
-        ems = OnlineEms(vehicle, args.mode, params)
+        ems = OnlineEms(vehicle, args.mode, params, model=fit_named(vehicle, args.fit))
         for cycle in args.cycles.split(","):
             demand = compute_demand(load_cycle(cycle), vehicle)
             simulate_online(vehicle, demand, ems)  # warm-up
             runs = np.stack([simulate_online(vehicle, demand, ems)[2].decide_s for _ in range(args.repeat)])
             us = (runs.min(axis=0) if args.per_step_min else runs.ravel()) * 1e6
             rows.append({"vehicle": vehicle.name, "cycle": cycle, "mode": args.mode, "rule": args.rule,
+                         "fit": args.fit or "default",
                          "params": {k: v for k, v in params.items() if k != "rule"},
                          "per_step_min": bool(args.per_step_min),
                          "decisions": int(us.size),
@@ -74,7 +77,7 @@ def main() -> int:
         print(json.dumps({"load_avg_1min": load, "cpus": os.cpu_count(), "rows": rows}, indent=1))
         return 0
     what = "each step's fastest of" if args.per_step_min else "all decisions of"
-    extra = "".join(f", {k} {v}" for k, v in params.items() if k != "rule")
+    extra = "".join(f", {k} {v}" for k, v in params.items() if k != "rule") + (f", fit {args.fit}" if args.fit else "")
     print(f"OnlineEms.decide (rule {args.rule}{extra}), {what} {args.repeat} closed-loop runs per cycle; "
           f"load average {load:.2f} on {os.cpu_count()} CPUs")
     print(f"{'vehicle':20s} {'cycle':14s} {'n':>6s} {'p50 us':>7s} {'p90 us':>7s} {'p99 us':>7s} {'max us':>8s}")
