@@ -291,3 +291,21 @@ def test_cli_fit_reports_the_offset_fit(capsys):
     assert main(["fit", "--fit", OFFSET]) == 0
     text = capsys.readouterr().out
     assert "electric two_branch_offset" in text and "c0 W" in text and "P_e(0) = 0 exactly" in text
+
+
+def test_switching_step_resolution_is_the_target_tolerance():
+    """Start-aware PMP on the offset model with the battery losses, default vehicle NEDC: SoE_N(s) jumps and Eq. 34's
+    switching step needs an SoE change no machine torque gives there (P_e jumps from 0 at idle to the offset). The
+    solve used to stop with "misses the target" (0.499875); the miss is within that step's resolution, which is now
+    the tolerance (reported), and the result is scored like any other."""
+    v = load_vehicle()
+    d = compute_demand(load_cycle("nedc"), v)
+    res = solve_pmp(v, d, 0.5, True, fit_convex_model(v, electric_fit=OFFSET), battery_losses=True)
+    from hev_ems_ros.core.strategies.pmp import SOE_TARGET_TOL
+
+    tol, miss = res.info["soe_target_tolerance"], abs(res.info["soe_final_model"] - 0.5)
+    assert res.info["s1"] is not None  # the jump and Eq. 34's switching step
+    assert SOE_TARGET_TOL < miss <= tol  # beyond the plain tolerance (the old error), within the step's span
+    assert tol < 2e-3  # one step's SoE change, not a free pass
+    sc = evaluate(v, d, res.controls, 0.5)[0]
+    assert sc.feasible and sc.unmet_steps == 0

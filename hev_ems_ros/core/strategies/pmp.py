@@ -469,6 +469,19 @@ class EquivalenceFactor:
     switching_step: int | None
     switching_time_s: float | None
     iterations: int
+    # |SoE change of the switching step at s1 - at s2|: the most the final SoE can miss the target by when no
+    # control of that step gives the exact change (an offset model's P_e jumps from 0 at idle to b0; eq34_switching)
+    switch_soe_span: float = 0.0
+
+
+#: |SoE_N - target| accepted on the convex model (beyond it a solve is an error), unless the switching step's own
+#: resolution (``EquivalenceFactor.switch_soe_span``) is coarser
+SOE_TARGET_TOL = 1e-4
+
+
+def target_tolerance(ef: EquivalenceFactor) -> float:
+    """The final-SoE tolerance of a solve that ended with ``ef``: ``SOE_TARGET_TOL``, or the switching step's span."""
+    return max(SOE_TARGET_TOL, ef.switch_soe_span * (1.0 + 1e-9))
 
 
 def eq34_switching(st: PmpSteps, sm: SoeModel, r1, r2, target: float, time_s: np.ndarray, dt_s: np.ndarray):
@@ -563,7 +576,8 @@ def solve_equivalence_factor(st: PmpSteps, sm: SoeModel, target: float, time_s, 
                           f"bracket [0, {S_MAX:g}]): SoE_N jumps there from {f_lo:.6g} to {f_hi:.6g}")
     r_lo, r_hi = sm.evaluate(s_lo), sm.evaluate(s_hi)
     controls, m, t_s = eq34_switching(st, sm, r_lo, r_hi, target, np.asarray(time_s, float), np.asarray(dt_s, float))
-    return EquivalenceFactor(0.5 * (s_lo + s_hi), s_lo, s_hi, m, t_s, sm.calls), controls
+    span = float(abs(r_lo[1][m] - r_hi[1][m]))
+    return EquivalenceFactor(0.5 * (s_lo + s_hi), s_lo, s_hi, m, t_s, sm.calls, span), controls
 
 
 # ---------------------------------------------------------------------------------------------
@@ -683,13 +697,13 @@ def solve_pmp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff:
             violated, bw = _plant_window_check(vehicle, model, st, demand, (on, ti, te, tb), soe[:-1], soe0, bw)
     cpu = time.perf_counter() - t0
     soe_n = float(soe[-1])
-    if abs(soe_n - target) > 1e-4:
+    if abs(soe_n - target) > target_tolerance(ef):
         raise SolverError(f"PMP final SoE on the convex model {soe_n:.6g} misses the target {target:.6g}")
     info = {
         "equivalence_factor": ef.s, "s1": ef.s1, "s2": ef.s2, "switching_step": ef.switching_step,
         "switching_time_s": ef.switching_time_s, "iterations": iterations,
         "variant": "battery_losses" if battery_losses else "lossless",
-        "soe_final_model": soe_n, "soe_target": target,
+        "soe_final_model": soe_n, "soe_target": target, "soe_target_tolerance": target_tolerance(ef),
         "soe_min_model": float(soe.min()), "soe_max_model": float(soe.max()),
         "unmet_steps_model": int(np.count_nonzero(st.traction & ~st.on_ok)),
         "battery_window": window, "plant_battery_limit_steps": int(np.count_nonzero(violated)),
@@ -699,6 +713,6 @@ def solve_pmp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff:
     return StrategyResult(method="pmp", controls=controls, cpu_s=cpu, engine_onoff=engine_onoff, info=info)
 
 
-__all__ = ["EquivalenceFactor", "OneStepDecision", "PmpSteps", "ScalarPmpRule", "SoeModel", "battery_power_limits_w",
+__all__ = ["SOE_TARGET_TOL", "target_tolerance", "EquivalenceFactor", "OneStepDecision", "PmpSteps", "ScalarPmpRule", "SoeModel", "battery_power_limits_w",
            "decide_steps", "eq32_engine_on_thresholds", "eq34_switching", "eq9_soe_decrease", "final_soe_vs_s",
            "pmp_decide", "prepare_steps", "solve_equivalence_factor", "solve_pmp", "step_limits"]

@@ -38,6 +38,7 @@ from .pmp import (
     _plant_window_check,
     prepare_steps,
     solve_equivalence_factor,
+    target_tolerance,
 )
 
 
@@ -182,7 +183,8 @@ def _solve(st: PmpSteps, vehicle: Vehicle, model: ConvexModel, demand, soe0: flo
     """(s, decisions (on, T_i, T_e, T_brake), SoE trajectory, details) for one battery window."""
     sm = _StartSoeModel(st, demand.dt_s, model.energy_j, soe0, vehicle, None, battery_losses)
     ef, controls = solve_equivalence_factor(st, sm, target, demand.time_s, demand.dt_s, s_hint=s_hint)
-    details = {"jump": ef.s1 is not None, "s1": ef.s1, "s2": ef.s2, "iterations": ef.iterations}
+    details = {"jump": ef.s1 is not None, "s1": ef.s1, "s2": ef.s2, "iterations": ef.iterations,
+               "soe_tolerance": target_tolerance(ef)}
     if ef.s1 is None:
         s, dec = ef.s, sm.evaluate(ef.s)[2]
     else:  # a jump: each side's sequence fixed, s solved for it; the cheaper one
@@ -204,7 +206,8 @@ def _solve(st: PmpSteps, vehicle: Vehicle, model: ConvexModel, demand, soe0: flo
             raise SolverError("start-aware PMP: neither on/off sequence at the jump of SoE_N(s) meets the final "
                               f"SoE target ({'; '.join(details.get('side_errors', []))})")
         _, s, dec, ef2 = best
-        details.update({"fixed_sequence_s1": ef2.s1, "fixed_sequence_s2": ef2.s2})
+        details.update({"fixed_sequence_s1": ef2.s1, "fixed_sequence_s2": ef2.s2,
+                        "soe_tolerance": target_tolerance(ef2)})
     on, ti, te, tb = (np.asarray(a) for a in dec[:4])
     p = st.elec_power(te) + st.p_aux_w + np.where(engine_starts(on), sm.p_start, 0.0)
     soe = np.concatenate([[soe0], soe0 - np.cumsum(sm.dsoe(p))])
@@ -284,14 +287,15 @@ def solve_pmp_starts(vehicle: Vehicle, demand, soe0: float, model: ConvexModel, 
             violated, bw = _plant_window_check(vehicle, model, st, demand, ctl, soe[:-1], soe0, bw)
     cpu = time.perf_counter() - t0
     soe_n = float(soe[-1])
-    if abs(soe_n - target) > 1e-4 and not repaired:
+    if abs(soe_n - target) > det["soe_tolerance"] and not repaired:
         raise SolverError(f"start-aware PMP final SoE on the convex model {soe_n:.6g} misses the target {target:.6g}")
     on = ctl[0]
     step_dt = float(dt[0]) if dt.size else 1.0
     info = {
         "equivalence_factor": s, "s1": det["s1"], "s2": det["s2"], "switching_step": None, "switching_time_s": None,
         "iterations": det["iterations"], "variant": "battery_losses" if battery_losses else "lossless",
-        "soe_final_model": soe_n, "soe_target": target, "soe_min_model": float(soe.min()),
+        "soe_final_model": soe_n, "soe_target": target, "soe_target_tolerance": det["soe_tolerance"],
+        "soe_min_model": float(soe.min()),
         "soe_max_model": float(soe.max()),
         "unmet_steps_model": int(np.count_nonzero(st.traction & ~st.on_ok)),
         "battery_window": window, "plant_battery_limit_steps": int(np.count_nonzero(violated)), "fit_s": fit_s,
