@@ -1,9 +1,10 @@
 """Decision compute time of the online EMS (not a test): p50/p99/max of ``OnlineEms.decide`` over whole cycles.
 
 Run: ``cd /work/main && PYTHONPATH=. .venv/bin/python bench/bench_adaptive.py [--cycles nedc,wltc_class3b]
-[--repeat 5] [--rule analytical|map] [--fit NAME] [--param NAME=VALUE ...] [--json]``. Target: p99 < 50 us. The decision is
-the numba-compiled PMP rule (``strategies/rule.py``, compiled on first use: the warm-up run is not timed);
-``--rule map`` the map-exact rule; ``--fit`` the convex model the EMS decides on (a ``hev-ems fit --fit`` name).
+[--repeat 5] [--rule analytical|map] [--fit NAME] [--param NAME=VALUE ...] [--json]``. Target: p99 < 50 us.
+The decision is the numba-compiled PMP rule (``strategies/rule.py``, compiled on first use: the warm-up run is
+not timed); ``--rule map`` the map-exact rule; ``--fit`` the convex model the EMS decides on (a ``hev-ems fit
+--fit`` name).
 Each cycle is run ``--repeat`` times in closed loop on the plant (``online_eval.simulate_online``); only
 the ``decide`` calls are timed (perf_counter around each), garbage collector left on, as in the node.
 The load average is printed: on a shared machine other

@@ -382,8 +382,9 @@ def run(args: argparse.Namespace) -> int:
                     "fuel": FIT_DESCRIPTIONS[("fuel", model.fuel_fit)],
                     "electric": FIT_DESCRIPTIONS[("electric", model.electric_fit)],
                     "pieces_layout": "fuel_pieces / electric_pieces: [piece][speed node][c0 W, c1 W/(N m), "
-                                     "c2 W/(N m)^2]; electric two_branch: piece 0 generating, 1 motoring; fuel envelope: "
-                                     "piece q linear on the q-th interval between the fuel map's torque nodes; "
+                                     "c2 W/(N m)^2]; electric two_branch: piece 0 generating, 1 motoring; "
+                                     "fuel envelope: piece q linear on the q-th interval between the fuel map's "
+                                     "torque nodes; "
                                      "a0..b2: the paper's single quadratics (reference)"},
             "model": model.to_dict(),
             "fuel_crossing_torque_nm": fuel_crossings(model) if model.fuel_pieces.shape[0] <= 2 else None,

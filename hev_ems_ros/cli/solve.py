@@ -30,9 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fit", choices=FITS, default=None,
                    help="convex model of PMP and cvx: two_branch (default, max of two quadratics), quadratic "
                    "(the paper's Eq. 25-26) or two_branch_offset (two_branch fuel; electric branches with a shared "
-                   "offset and P_e(0) = 0 exactly, T_e = 0 a candidate of its own; measured, not the default) or envelope (the "
-                   "fuel map's lower convex envelope per speed with the two_branch_offset electric fit; with "
-                   "--battery-losses within 0.11 %% of the start-aware DP on the bundled cycles, docs/CONVEX_MODEL_GAP.md)")
+                   "offset and P_e(0) = 0 exactly, T_e = 0 a candidate of its own; measured, not the default) or "
+                   "envelope (the fuel map's lower convex envelope per speed with the two_branch_offset electric "
+                   "fit; with --battery-losses within 0.11 %% of the start-aware DP on the bundled cycles, "
+                   "docs/CONVEX_MODEL_GAP.md)")
     p.add_argument("--battery-losses", action="store_true",
                    help="PMP minimises the Hamiltonian with the battery losses included (a few Newton steps per "
                    "step) instead of the paper's lossless closed form; s_ref stays the lossless factor")

@@ -232,9 +232,9 @@ def _realistic_section(vehicle, real: dict[str, OfflineRun], paper: dict[tuple[s
         def starts(m: str, run: OfflineRun = run) -> str:
             return str(run.runs[m].score.engine_starts) if m in run.runs else "-"
 
-        md.append(f"| {c} | {dp.fuel_corrected_l_per_100km:.3f} | {dp.engine_starts} | {fmt(run.gap_to_dp_pct('cvx'))} | "
-                  f"{fmt(run.gap_to_dp_pct('pmp'))} | {starts('pmp')} | {fmt(run.gap_to_dp_pct('ecms'))} | "
-                  f"{starts('ecms')} | {fmt(envelope_gap_pct(run, env, 'cvx'))} | "
+        md.append(f"| {c} | {dp.fuel_corrected_l_per_100km:.3f} | {dp.engine_starts} | "
+                  f"{fmt(run.gap_to_dp_pct('cvx'))} | {fmt(run.gap_to_dp_pct('pmp'))} | {starts('pmp')} | "
+                  f"{fmt(run.gap_to_dp_pct('ecms'))} | {starts('ecms')} | {fmt(envelope_gap_pct(run, env, 'cvx'))} | "
                   f"{fmt(envelope_gap_pct(run, env, 'pmp'))} | {starts('pmp', env)} | {breaches} | "
                   f"{pdp.score.engine_starts} | {paid_gap:+.2f} |")
     gaps = {m: [envelope_gap_pct(real[c], envelope[c], m) for c in cycles] for m in ("pmp", "cvx")}

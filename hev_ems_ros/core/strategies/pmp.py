@@ -713,6 +713,7 @@ def solve_pmp(vehicle: Vehicle, demand: Demand, soe0: float = 0.5, engine_onoff:
     return StrategyResult(method="pmp", controls=controls, cpu_s=cpu, engine_onoff=engine_onoff, info=info)
 
 
-__all__ = ["SOE_TARGET_TOL", "target_tolerance", "EquivalenceFactor", "OneStepDecision", "PmpSteps", "ScalarPmpRule", "SoeModel", "battery_power_limits_w",
+__all__ = ["SOE_TARGET_TOL", "target_tolerance", "EquivalenceFactor", "OneStepDecision", "PmpSteps", "ScalarPmpRule",
+           "SoeModel", "battery_power_limits_w",
            "decide_steps", "eq32_engine_on_thresholds", "eq34_switching", "eq9_soe_decrease", "final_soe_vs_s",
            "pmp_decide", "prepare_steps", "solve_equivalence_factor", "solve_pmp", "step_limits"]
