@@ -214,3 +214,20 @@ def test_check_uses_only_the_replies_with_the_runs_id(reference, tmp_path):
     assert got["foreign_replies"] == 300 and want["foreign_replies"] == 0
     rec = load_recording(bag)
     assert np.array_equal(rec.commands["motor_torque_nm"], load_recording(reference).commands["motor_torque_nm"])
+
+
+def test_check_against_the_envelope_model_with_the_battery_losses(reference, capsys):
+    """`hev-ems check --fit envelope --battery-losses`: the offline PMP and cvx on that model and Hamiltonian (the
+    JSON names them), the same DP, and the EMS scored with the s_ref of that run."""
+    from hev_ems_ros.cli import main
+
+    assert main(["check", str(reference), "--method", "pmp,cvx,dp", "--fit", "envelope", "--battery-losses",
+                 "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["convex_model"] == {"fuel_fit": "envelope", "electric_fit": "two_branch_offset"}
+    assert data["results"]["pmp"]["info"]["variant"] == "battery_losses"
+    assert {"pmp", "cvx", "dp"} <= set(data["results"]) and data["gap_to_dp_pct"] is not None
+    default = check_bag(reference, methods=("pmp", "cvx", "dp"))
+    assert default["convex_model"]["fuel_fit"] == "two_branch"
+    dp, dp_default = data["results"]["dp"]["fuel_g"], default["results"]["dp"]["fuel_g"]
+    assert dp == pytest.approx(dp_default, rel=1e-9)  # the DP does not depend on the convex model

@@ -5,7 +5,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .solve import parse_methods
+from .solve import add_model_options, parse_methods
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,6 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("bag", type=Path, help="MCAP file or rosbag2 folder (ros2 bag record): hev-ems run's, or any "
                    "with /hev/demand and /hev/state or /hev/torque_split")
     p.add_argument("--method", default="all", help="offline methods: pmp, cvx, ecms, dp, all or a comma list")
+    add_model_options(p)
     p.add_argument("--no-start-cost", action="store_true",
                    help="score the run and solve the optimum with engine starts free and no min times "
                    "(the paper's setting)")
@@ -47,7 +48,8 @@ def run(args: argparse.Namespace) -> int:
     if "pmp" not in methods:
         methods = ("pmp", *methods)  # s_ref comes from PMP; its row is cheap
     data = check_bag(args.bag, methods=methods, plot=args.plot, export_dir=args.export, vehicle=args.vehicle,
-                     cycle=args.cycle, soe0=args.soe0, start_cost=not args.no_start_cost)
+                     cycle=args.cycle, soe0=args.soe0, start_cost=not args.no_start_cost, fit=args.fit,
+                     battery_losses=args.battery_losses)
     if args.json:
         print(json.dumps(data, indent=2, default=str))
     else:

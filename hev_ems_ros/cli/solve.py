@@ -13,6 +13,20 @@ from hev_ems_ros.core.offline import METHODS, export, solve_offline
 from ..core.vehicle.loader import VEHICLE_SPEC_HELP
 
 
+def add_model_options(p: argparse.ArgumentParser) -> None:
+    """``--fit`` and ``--battery-losses``: the convex model and Hamiltonian of the offline PMP / cvx (solve, check)."""
+    p.add_argument("--fit", choices=FITS, default=None,
+                   help="convex model of PMP and cvx: two_branch (default, max of two quadratics), quadratic "
+                   "(the paper's Eq. 25-26) or two_branch_offset (two_branch fuel; electric branches with a shared "
+                   "offset and P_e(0) = 0 exactly, T_e = 0 a candidate of its own; measured, not the default) or "
+                   "envelope (the fuel map's lower convex envelope per speed with the two_branch_offset electric "
+                   "fit; with --battery-losses within 0.11 %% of the start-aware DP on the bundled cycles, "
+                   "docs/CONVEX_MODEL_GAP.md)")
+    p.add_argument("--battery-losses", action="store_true",
+                   help="PMP minimises the Hamiltonian with the battery losses included (a few Newton steps per "
+                   "step) instead of the paper's lossless closed form; s_ref stays the lossless factor")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "solve", help="offline optimum of a cycle: pmp, cvx, ecms, dp or all",
@@ -27,16 +41,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dp-soe-points", type=int, default=None, help="DP SoE grid size (default: the DP's own)")
     p.add_argument("--grid", default=None, metavar="N,N,...",
                    help="DP grid-convergence study over these SoE grid sizes, e.g. 500,1000,2000,4000")
-    p.add_argument("--fit", choices=FITS, default=None,
-                   help="convex model of PMP and cvx: two_branch (default, max of two quadratics), quadratic "
-                   "(the paper's Eq. 25-26) or two_branch_offset (two_branch fuel; electric branches with a shared "
-                   "offset and P_e(0) = 0 exactly, T_e = 0 a candidate of its own; measured, not the default) or "
-                   "envelope (the fuel map's lower convex envelope per speed with the two_branch_offset electric "
-                   "fit; with --battery-losses within 0.11 %% of the start-aware DP on the bundled cycles, "
-                   "docs/CONVEX_MODEL_GAP.md)")
-    p.add_argument("--battery-losses", action="store_true",
-                   help="PMP minimises the Hamiltonian with the battery losses included (a few Newton steps per "
-                   "step) instead of the paper's lossless closed form; s_ref stays the lossless factor")
+    add_model_options(p)
     p.add_argument("--no-start-cost", action="store_true",
                    help="engine starts cost nothing and no min on/off times (the vehicle as with start: none; "
                    "the paper's setting)")

@@ -249,8 +249,11 @@ def _ems_summary(score, rec: Recording) -> dict[str, Any]:
 
 
 def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "ecms", "dp"),
-                    dp_options: dict | None = None) -> tuple[dict[str, Any], Any, PlantResult]:
-    """(JSON dict, OfflineRun, the recorded run as PlantResult)."""
+                    dp_options: dict | None = None, fit: str | None = None,
+                    battery_losses: bool = False) -> tuple[dict[str, Any], Any, PlantResult]:
+    """(JSON dict, OfflineRun, the recorded run as PlantResult). ``fit`` (a ``--fit`` name) and ``battery_losses``:
+    the offline PMP / cvx's model and Hamiltonian (``solve_offline``'s ``model``, ``pmp_battery_losses``)."""
+    from .convex_model import fit_named
     from .evaluate import score_result
     from .offline import solve_offline
 
@@ -259,8 +262,10 @@ def check_recording(rec: Recording, methods: tuple[str, ...] = ("pmp", "cvx", "e
     result = recorded_result(rec, resim)
     offline_error = None
     try:
+        model = None if fit is None else fit_named(rec.vehicle, fit)
         offline = solve_offline(rec.vehicle, rec.demand, methods, engine_onoff=True, soe0=rec.soe0,
-                                dp_options=dp_options, progress=False)
+                                dp_options=dp_options, progress=False, model=model,
+                                pmp_battery_losses=battery_losses)
     except UserError as exc:  # a bad argument; a method's own failure is reported per method instead
         offline, offline_error = None, str(exc)
     score = score_result(rec.vehicle, rec.demand, result, rec.soe0, s_ref=offline.s_ref if offline else None)
@@ -324,14 +329,16 @@ def _saturation_mask() -> int:
 def check_bag(path: str | Path, *, methods: tuple[str, ...] = ("pmp", "cvx", "ecms", "dp"),
               dp_options: dict | None = None,
               plot: str | Path | None = None, export_dir: str | Path | None = None, vehicle=None, cycle=None,
-              soe0: float | None = None, start_cost: bool = True) -> dict[str, Any]:
+              soe0: float | None = None, start_cost: bool = True, fit: str | None = None,
+              battery_losses: bool = False) -> dict[str, Any]:
     """Check a recorded run (see the module docstring); optionally plot and export trajectories.
     ``vehicle``, ``cycle``, ``soe0``: for a bag without hev-ems run information (``load_recording``).
-    ``start_cost=False``: the vehicle without its start model (``--no-start-cost``)."""
+    ``start_cost=False``: the vehicle without its start model (``--no-start-cost``); ``fit``, ``battery_losses``:
+    ``check_recording``."""
     rec = load_recording(path, vehicle=vehicle, cycle=cycle, soe0=soe0)
     if not start_cost:
         rec = dataclasses.replace(rec, vehicle=rec.vehicle.without_start_cost())
-    data, offline, result = check_recording(rec, methods, dp_options)
+    data, offline, result = check_recording(rec, methods, dp_options, fit, battery_losses)
     if plot is not None:
         data["plot"] = str(plot_check(rec, offline, result, Path(plot)))
     if export_dir is not None and offline is not None:
