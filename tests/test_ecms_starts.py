@@ -122,13 +122,15 @@ def test_start_aware_ecms_is_near_the_start_aware_dp(vehicle, ece):
 
 
 def test_realistic_table_has_the_ecms_column(vehicle, ece):
-    """reproduce's realistic section on one (short) cycle: the ECMS-with-starts gap and starts are in the row."""
+    """reproduce's realistic section on one (short) cycle: the ECMS-with-starts gap and starts are in the row, and the
+    envelope model's PMP/CVX gap (with the battery losses) against the same DP and s_ref."""
     from hev_ems_ros.core.offline import solve_offline
-    from hev_ems_ros.core.reproduce import _realistic_section
+    from hev_ems_ros.core.reproduce import _realistic_section, envelope_gap_pct, envelope_run
 
     real = {"ece": solve_offline(vehicle, ece, progress=False)}
     paper = {("ece", True): solve_offline(vehicle.without_start_cost(), ece, methods=("dp",), progress=False)}
-    md = _realistic_section(vehicle, real, paper, ["ece"])
+    env = {"ece": envelope_run(vehicle, real["ece"])}
+    md = _realistic_section(vehicle, real, paper, ["ece"], env)
     head = next(line for line in md if line.startswith("| cycle"))
     assert "ECMS gap %" in head and "ECMS starts" in head
     row = next(line for line in md if line.startswith("| ece |")).strip("|").split("|")
@@ -137,3 +139,8 @@ def test_realistic_table_has_the_ecms_column(vehicle, ece):
     assert float(row[cols.index("ECMS gap %")]) == pytest.approx(real["ece"].gap_to_dp_pct("ecms"), abs=1e-3)
     assert int(row[cols.index("ECMS starts")]) == ecms_run.score.engine_starts
     assert ecms_run.strategy.info["start_aware"]
+    gap = envelope_gap_pct(real["ece"], env["ece"], "cvx")
+    assert "envelope + losses: PMP/CVX gap %" in cols
+    assert float(row[cols.index("envelope + losses: PMP/CVX gap %")]) == pytest.approx(gap, abs=1e-3)
+    assert env["ece"].runs["pmp"].strategy.info["variant"] == "battery_losses"
+    assert any(line.startswith("Largest |gap| to the start-aware DP with the envelope model") for line in md)
