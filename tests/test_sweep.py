@@ -159,3 +159,26 @@ def test_bad_options_exit_2(tmp_path, capsys):
         case_vehicle("default", {}).machine.max_torque_nm(0.0)
     short = case_cycle("nedc", 10.0)
     assert short.duration_s == 10.0 and short.samples == 11
+
+
+def test_battery_losses_and_the_envelope_fit_as_solve_options():
+    """`--param fit=envelope --param battery_losses=true,false`: each case's PMP with that Hamiltonian (run in-process:
+    ``_solve`` is what a worker calls; the two differ, as ``solve --battery-losses`` does), and a value that is not a
+    boolean is refused by name."""
+    from hev_ems_ros.core.convex_model import fit_named
+    from hev_ems_ros.core.cycles import compute_demand
+    from hev_ems_ros.core.strategies.pmp import solve_pmp
+    from hev_ems_ros.core.sweep import _solve
+
+    params = parse_params(["fit=envelope", "battery_losses=true,false", "duration_s=200"])
+    assert params == {"fit": ["envelope"], "battery_losses": [True, False], "duration_s": [200]}
+    cases = build_cases(["default"], ["nedc"], ["pmp"], params)
+    rows = {dict(c.params)["battery_losses"]: _solve(c) for c in cases}
+    vehicle = case_vehicle("default", {})
+    demand = compute_demand(case_cycle("nedc", 200.0), vehicle)
+    for losses, row in rows.items():
+        want = solve_pmp(vehicle, demand, 0.5, True, fit_named(vehicle, "envelope"), battery_losses=losses)
+        assert row["equivalence_factor"] == pytest.approx(want.info["equivalence_factor"], rel=1e-9)
+    assert rows[True]["equivalence_factor"] != pytest.approx(rows[False]["equivalence_factor"], rel=1e-3)
+    with pytest.raises(UserError, match="battery_losses: expected true or false"):
+        parse_params(["battery_losses=1"])

@@ -9,8 +9,9 @@ Parameters (``--param NAME=V1,V2``; the sweep runs the Cartesian product):
 - ``section.key`` (a dot): a vehicle-file field, e.g. ``battery.modules_in_series=16,20`` or
   ``electric_machine.max_power_kw=10,15`` (parametric components are resized, map files stay);
 - ``ems.NAME``: an online-EMS parameter (``online`` method; docs/ONLINE_EMS.md);
-- ``soe0``, ``engine_onoff``, ``dp_soe_points``, ``fit`` (two_branch | quadratic), ``duration_s``
-  (only the cycle's first seconds): solve options.
+- ``soe0``, ``engine_onoff``, ``dp_soe_points``, ``fit`` (a ``--fit`` name), ``battery_losses`` (the PMP's
+  Hamiltonian with them, ``solve --battery-losses``; with ``fit=envelope`` the PMP and cvx come within ~0.1 % of the
+  DP, docs/CONVEX_MODEL_GAP.md), ``duration_s`` (only the cycle's first seconds): solve options.
 
 Execution: a ``dask.distributed`` client (a LocalCluster on 127.0.0.1 by default, or an existing
 scheduler). Each finished case is appended to ``DIR/cases.jsonl`` at once, so an interrupted sweep
@@ -38,7 +39,8 @@ from .convex_model import FITS  # the commands' --fit names (fit_pair)
 from .errors import UserError
 
 ONLINE = "online"
-OPTIONS = {"soe0": float, "engine_onoff": bool, "dp_soe_points": int, "fit": str, "duration_s": float}
+OPTIONS = {"soe0": float, "engine_onoff": bool, "dp_soe_points": int, "fit": str, "battery_losses": bool,
+           "duration_s": float}
 ALLOWED_FAILURES = 0  # LocalCluster: no scheduler-side retry; run_sweep retries a killed case alone
 FIRST_COLUMNS = ("case_id", "vehicle", "cycle", "method", "params", "status", "error", "attempts")
 FIGURES = ("fuel_g", "fuel_l_per_100km", "fuel_corrected_g", "fuel_corrected_l_per_100km", "gap_to_dp_pct",
@@ -101,6 +103,8 @@ def parse_params(items: list[str]) -> dict[str, list[Any]]:
         if name in OPTIONS and OPTIONS[name] in (int, float) and any(
                 isinstance(v, bool) or not isinstance(v, (int, float)) for v in vals):
             raise UserError(f"--param {name}: expected numbers, got {values!r}")
+        if name in OPTIONS and OPTIONS[name] is bool and any(not isinstance(v, bool) for v in vals):
+            raise UserError(f"--param {name}: expected true or false, got {values!r}")
         if name.startswith("ems."):
             from .strategies.adaptive import validate_params
 
@@ -223,7 +227,7 @@ def _solve(case: Case) -> dict[str, Any]:
         return out
     dp_options = {"n_soe": int(p["dp_soe_points"])} if "dp_soe_points" in p else None
     run = solve_offline(vehicle, demand, (case.method,), engine_onoff=onoff, soe0=soe0, dp_options=dp_options,
-                        model=model, progress=False)
+                        model=model, progress=False, pmp_battery_losses=bool(p.get("battery_losses", False)))
     summary = run.runs[case.method].summary()
     out = dict(base, **_scalars(summary))
     out["s_ref"] = run.s_ref
