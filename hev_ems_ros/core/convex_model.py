@@ -447,11 +447,17 @@ def _torque_samples(lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
     return lo[:, None] + (hi - lo)[:, None] * frac[None, :]
 
 
+def _engine_range(vehicle: Vehicle, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(engine speed at shaft speeds w, clipped to idle..max; its torque limit T_max >= 0): what the fuel fits cover."""
+    eng = vehicle.engine
+    w_eng = np.clip(w, eng.idle_speed_radps, eng.max_speed_radps)
+    return w_eng, np.maximum(eng.max_torque_nm(w_eng), 0.0)
+
+
 def _engine_samples(vehicle: Vehicle, w: np.ndarray, n_torques: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(clipped engine speed, torque samples (n, m), true fuel power (n, m))."""
     eng = vehicle.engine
-    w_eng = np.clip(w, eng.idle_speed_radps, eng.max_speed_radps)
-    t_max = np.maximum(eng.max_torque_nm(w_eng), 0.0)
+    w_eng, t_max = _engine_range(vehicle, w)
     torques = _torque_samples(np.zeros_like(t_max), t_max, n_torques)
     power = eng.fuel_lhv_j_per_g * eng.fuel_rate_gps(np.broadcast_to(w_eng[:, None], torques.shape), torques)
     return w_eng, torques, power
@@ -548,8 +554,7 @@ def fuel_envelope_pieces(vehicle: Vehicle, w: np.ndarray) -> np.ndarray:
     eng = vehicle.engine
     nodes = np.asarray(eng.fuel_map.y, dtype=float)
     knots = np.unique(np.concatenate([[0.0], nodes[nodes > 0.0]]))
-    w_eng = np.clip(w, eng.idle_speed_radps, eng.max_speed_radps)
-    t_max = np.maximum(eng.max_torque_nm(w_eng), 0.0)
+    w_eng, t_max = _engine_range(vehicle, w)
     values = np.empty((w.size, knots.size))
     for i in range(w.size):
         t = np.unique(np.concatenate([knots[knots < t_max[i]], [t_max[i]]]))

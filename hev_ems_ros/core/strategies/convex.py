@@ -324,6 +324,27 @@ def _validate(vehicle: Vehicle, demand: Demand, soe0, engine_on, soe_target) -> 
     return on, float(soe0), float(soe_target)
 
 
+def _square_below(q, u):
+    """``q >= u^2`` per step as the 3-dimensional second-order cone ``||(2u, q - 1)|| <= q + 1``."""
+    import cvxpy as cp
+
+    return cp.SOC(q + 1.0, cp.vstack([2.0 * u, q - 1.0]), axis=0)
+
+
+def _above_pieces(power, torque, pieces: np.ndarray) -> list:
+    """``power >= c0 + c1 torque + c2 torque^2`` for every piece (pieces, 3, N), in the scaled units of
+    ``build_problem``: a cone per piece (``_square_below``), a linear inequality where a piece is linear at every
+    step (c2 = 0: the envelope fit's pieces)."""
+    import cvxpy as cp
+
+    ts, ps = T_SCALE_NM, P_SCALE_W
+    out = []
+    for c0, c1, c2 in (pieces[j] for j in range(pieces.shape[0])):
+        q = power - c0 / ps - cp.multiply(c1 * ts / ps, torque)
+        out.append(_square_below(q, cp.multiply(np.sqrt(c2 / ps) * ts, torque)) if np.any(c2) else q >= 0.0)
+    return out
+
+
 def build_problem(data: StepData, model: ConvexModel, soe0: float, soe_target: float,
                   soe_limits: tuple[float, float], brake_reward: float = BRAKE_REWARD):
     """The scaled cvxpy problem, vectorised: one constraint per kind, no loop over steps.
@@ -360,27 +381,15 @@ def build_problem(data: StepData, model: ConvexModel, soe0: float, soe_target: f
     else:  # epigraph of the max of the fuel pieces: P_f >= c0_i + c1_i T_i + c2_i T_i^2 for every piece i
         pf = cp.Variable(n, name="fuel_power")
         fuel = cp.sum(cp.multiply(dt * ps / J_SCALE_J, pf))
-        for piece in range(fp.shape[0]):
-            qf = pf - fp[piece, 0] / ps - cp.multiply(fp[piece, 1] * ts / ps, ti)
-            if not np.any(fp[piece, 2]):  # a linear piece (the envelope fit's): a linear inequality, no cone
-                cones[f"fuel_power_{piece}"] = qf >= 0.0
-                continue
-            uf = cp.multiply(np.sqrt(fp[piece, 2] / ps) * ts, ti)
-            cones[f"fuel_power_{piece}"] = cp.SOC(qf + 1.0, cp.vstack([2.0 * uf, qf - 1.0]), axis=0)
+        for piece, con in enumerate(_above_pieces(pf, ti, fp)):
+            cones[f"fuel_power_{piece}"] = con
     tb = data.shaft_torque_nm / ts - data.k_em * te - cp.multiply(c, ti)  # friction brake, scaled
     reward = cp.sum(cp.multiply(brake_reward * dt * data.shaft_speed_radps * ts / J_SCALE_J, tb))  # tb <= 0
-    # P_e >= b0 + b1 T_e + b2 T_e^2 for every piece (scaled):  q1 = P_e - b0 - b1 T_e >= (sqrt(b2) T_e)^2
-    for j in range(ep.shape[0]):
-        q1 = pe - ep[j, 0] / ps - cp.multiply(ep[j, 1] * ts / ps, te)
-        if not np.any(ep[j, 2]):  # a linear piece: a linear inequality
-            cones["machine_power" if j == 0 else f"machine_power_{j}"] = q1 >= 0.0
-            continue
-        u1 = cp.multiply(np.sqrt(ep[j, 2] / ps) * ts, te)
-        cones["machine_power" if j == 0 else f"machine_power_{j}"] = cp.SOC(q1 + 1.0, cp.vstack([2.0 * u1, q1 - 1.0]),
-                                                                              axis=0)
+    # P_e >= b0 + b1 T_e + b2 T_e^2 for every piece (scaled)
+    for j, con in enumerate(_above_pieces(pe, te, ep)):
+        cones["machine_power" if j == 0 else f"machine_power_{j}"] = con
     # P_e + P_aux <= OCV i - R i^2 (scaled):  q2 = OCV i - P_e - P_aux >= (sqrt(R) i)^2
     q2 = ocv * is_ / ps * i - pe - (model.accessory_power_w + _start_power(data)) / ps
-    u2 = np.sqrt(r / ps) * is_ * i
     cons = {
         "brake": tb <= 0.0,
         "engine_lo": ti >= 0.0,
@@ -388,7 +397,7 @@ def build_problem(data: StepData, model: ConvexModel, soe0: float, soe_target: f
         "machine_lo": te >= data.machine_torque_min_nm / ts,
         "machine_hi": te <= data.machine_torque_max_nm / ts,
         **cones,
-        "battery_power": cp.SOC(q2 + 1.0, cp.vstack([2.0 * u2, q2 - 1.0]), axis=0),
+        "battery_power": _square_below(q2, np.sqrt(r / ps) * is_ * i),
         "current_lo": i >= model.i_min_a / is_,
         "current_hi": i <= i_hi / is_,
         "dynamics": x[1:] == x[:-1] - cp.multiply(alpha, i),
