@@ -58,9 +58,6 @@ PREP_COLUMNS = 13
 # + (eps + s zeta) T_e^2 on [x_lo, x_hi]
 IV_X_LO, IV_X_HI, IV_ALPHA, IV_GAMMA, IV_EPS, IV_BETA, IV_DELTA, IV_ZETA = range(8)
 IV_COLUMNS = 8
-# while ``prepare_step`` merges intervals: the active fuel / electric piece of each, in the columns its coefficients
-# then overwrite
-IV_FUEL_PIECE, IV_ELEC_PIECE = IV_ALPHA, IV_GAMMA
 
 _njit = numba.njit(cache=True, nogil=True)
 
@@ -276,35 +273,41 @@ def prepare_step(k, w, gear, t_dem, fuel, elec, ti_max, m_lo, m_hi, p_lo_w, p_hi
     # the non-empty intervals in order (a step with lo == hi keeps its first, empty, one), neighbours with the same
     # active piece pair merged (many pieces, e.g. the envelope fit's, cross outside the ranges where they are active)
     m = 0
-    f_prev, e_prev = -1, -1
+    active = -1  # the piece pair (``_active_pair``) of the last interval written
     for i in range(n - 1):
         if bps[i + 1] > bps[i]:
-            mid = 0.5 * (bps[i] + bps[i + 1])
-            f = _active_piece(fuel, np.minimum(t_dem - k * mid, ti_max))
-            e = _active_piece(elec, mid)
-            if m > 0 and f == f_prev and e == e_prev:
+            pair = _active_pair(fuel, elec, t_dem, k, ti_max, 0.5 * (bps[i] + bps[i + 1]))
+            if m > 0 and pair == active:
                 iv[m - 1, IV_X_HI] = bps[i + 1]
-                continue
-            iv[m, IV_X_LO], iv[m, IV_X_HI] = bps[i], bps[i + 1]
-            iv[m, IV_FUEL_PIECE], iv[m, IV_ELEC_PIECE] = f, e
-            f_prev, e_prev = f, e
-            m += 1
+            else:
+                _write_interval(iv, m, bps[i], bps[i + 1], fuel, elec, pair, t_dem, k, p_aux_w)
+                active = pair
+                m += 1
     if m == 0:
-        iv[0, IV_X_LO], iv[0, IV_X_HI] = bps[0], bps[1]
-        mid = 0.5 * (bps[0] + bps[1])
-        iv[0, IV_FUEL_PIECE] = _active_piece(fuel, np.minimum(t_dem - k * mid, ti_max))
-        iv[0, IV_ELEC_PIECE] = _active_piece(elec, mid)
+        pair = _active_pair(fuel, elec, t_dem, k, ti_max, 0.5 * (bps[0] + bps[1]))
+        _write_interval(iv, 0, bps[0], bps[1], fuel, elec, pair, t_dem, k, p_aux_w)
         m = 1
-    for i in range(m):
-        f, e = int(iv[i, IV_FUEL_PIECE]), int(iv[i, IV_ELEC_PIECE])
-        c0, c1, c2 = fuel[f, 0], fuel[f, 1], fuel[f, 2]
-        iv[i, IV_ALPHA] = c0 + t_dem * (c1 + c2 * t_dem)
-        iv[i, IV_GAMMA] = -k * (c1 + 2.0 * c2 * t_dem)
-        iv[i, IV_EPS] = k * k * c2
-        iv[i, IV_BETA] = elec[e, 0] + p_aux_w
-        iv[i, IV_DELTA] = elec[e, 1]
-        iv[i, IV_ZETA] = elec[e, 2]
     return m
+
+
+@_njit
+def _active_pair(fuel, elec, t_dem, k, ti_max, te):
+    """The active fuel and electric pieces at machine torque te, as one index: fuel x electric pieces + electric."""
+    return _active_piece(fuel, np.minimum(t_dem - k * te, ti_max)) * elec.shape[0] + _active_piece(elec, te)
+
+
+@_njit
+def _write_interval(iv, m, x_lo, x_hi, fuel, elec, pair, t_dem, k, p_aux_w):
+    """Interval m on [x_lo, x_hi] with the piece pair ``pair`` (``_active_pair``): H_on's coefficients there."""
+    f, e = pair // elec.shape[0], pair % elec.shape[0]
+    c0, c1, c2 = fuel[f, 0], fuel[f, 1], fuel[f, 2]
+    iv[m, IV_X_LO], iv[m, IV_X_HI] = x_lo, x_hi
+    iv[m, IV_ALPHA] = c0 + t_dem * (c1 + c2 * t_dem)
+    iv[m, IV_GAMMA] = -k * (c1 + 2.0 * c2 * t_dem)
+    iv[m, IV_EPS] = k * k * c2
+    iv[m, IV_BETA] = elec[e, 0] + p_aux_w
+    iv[m, IV_DELTA] = elec[e, 1]
+    iv[m, IV_ZETA] = elec[e, 2]
 
 
 @_njit
