@@ -120,21 +120,18 @@ def test_envelope_pmp_with_battery_losses_is_within_the_target_of_the_dp(name):
     PMP/CVX on the envelope model with the battery losses in the Hamiltonian meet it on NEDC, where the default model
     misses it on the Insight (measured +0.8 %, +0.001 % with this model; docs/CONVEX_MODEL_GAP.md)."""
     from hev_ems_ros.core.offline import solve_offline
+    from hev_ems_ros.core.reproduce import envelope_gap_pct, envelope_run
 
     if name == "insight" and not INSIGHT.is_file():
         pytest.skip("the Insight data is not in this checkout")
     v = load_vehicle(INSIGHT if name == "insight" else None)
     d = compute_demand(load_cycle("nedc"), v)
     ref = solve_offline(v, d, ("pmp", "dp"))
-    run = solve_offline(v, d, ("pmp", "cvx"), model=fit_named(v, "envelope"), pmp_battery_losses=True)
-    dp = ref.runs["dp"].score.fuel_corrected_g
-    from hev_ems_ros.core.evaluate import charge_corrected_fuel_g
-
+    run = envelope_run(v, ref)
     for method in ("pmp", "cvx"):
         sc = run.runs[method].score
         assert sc.feasible and sc.unmet_steps == 0
-        fuel = charge_corrected_fuel_g(sc.fuel_g, 0.5, sc.soe_final, v, ref.s_ref)
-        assert 100.0 * (fuel - dp) / dp < 0.5, method
+        assert envelope_gap_pct(ref, run, method) < 0.5, method
 
 
 def test_cli_fit_reports_the_envelope(capsys):

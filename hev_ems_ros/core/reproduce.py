@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .convex_model import fit_named
 from .cycles import bundled_cycle_names, compute_demand, load_cycle
 from .errors import UserError
 from .offline import OPTIMALITY_TOLERANCE_PCT, OfflineRun, solve_offline
@@ -176,13 +177,12 @@ def _online_section(online_rows: dict[str, list[dict]]) -> list[str]:
 STAGES_PER_VEHICLE = 3  # the paper's model, the DP grid study, the online EMS (after the cycle solves)
 
 
-def envelope_run(vehicle, run: OfflineRun) -> OfflineRun:
-    """PMP and PMP/CVX of ``run``'s cycle on the envelope model (``--fit envelope``) with the battery losses in the
-    PMP's Hamiltonian (``--battery-losses``): the offline methods that meet issue 10's 0.5 % target."""
-    from .convex_model import fit_named
-
+def envelope_run(vehicle, run: OfflineRun, model=None) -> OfflineRun:
+    """PMP and PMP/CVX of ``run``'s cycle on the envelope model (``--fit envelope``; ``model``: that model, fitted
+    once per vehicle by the caller) with the battery losses in the PMP's Hamiltonian (``--battery-losses``): the
+    offline methods that meet issue 10's 0.5 % target."""
     return solve_offline(vehicle, run.demand, ("pmp", "cvx"), engine_onoff=True, soe0=run.soe0,
-                         model=fit_named(vehicle, "envelope"), progress=False, pmp_battery_losses=True)
+                         model=model or fit_named(vehicle, "envelope"), progress=False, pmp_battery_losses=True)
 
 
 def envelope_gap_pct(run: OfflineRun, env: OfflineRun, method: str) -> float | None:
@@ -417,11 +417,12 @@ def _reproduce(out_dir: Path, vehicles, progress, cycles, grid) -> Path:
         real: dict[str, OfflineRun] = {}
         envelope: dict[str, OfflineRun] = {}
         if realistic_vehicle.start is not None:
+            envelope_model = fit_named(realistic_vehicle, "envelope")
             for c in all_cycles:
                 progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: {c}, with start cost")
                 demand = compute_demand(load_cycle(c), realistic_vehicle)
                 real[c] = solve_offline(realistic_vehicle, demand, engine_onoff=True, progress=False)
-                envelope[c] = envelope_run(realistic_vehicle, real[c])
+                envelope[c] = envelope_run(realistic_vehicle, real[c], envelope_model)
             md += _realistic_section(realistic_vehicle, real, runs, all_cycles, envelope)
         # the online EMS on every cycle (the closed loop's code path: Plant.step + OnlineEms.decide)
         progress(f"[{time.perf_counter() - t_start:6.1f} s] {name}: online EMS on every cycle")
