@@ -52,8 +52,9 @@ def test_envelope_pieces_are_the_maps_convex_minorant(vehicle):
     eng = vehicle.engine
     w = model.speeds_radps
     pieces = fuel_envelope_pieces(vehicle, w)
+    # exact on purpose: the model's pieces ARE this function's output (same inputs, same process)
     np.testing.assert_array_equal(pieces, model.fuel_pieces)
-    assert not np.any(pieces[:, :, 2])
+    assert not np.any(pieces[:, :, 2])  # built as zeros, not computed
     w_eng = np.clip(w, eng.idle_speed_radps, eng.max_speed_radps)
     t_max = np.maximum(eng.max_torque_nm(w_eng), 0.0)
     knots = np.unique(np.concatenate([[0.0], np.asarray(eng.fuel_map.y)[np.asarray(eng.fuel_map.y) > 0]]))
