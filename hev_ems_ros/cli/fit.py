@@ -110,8 +110,11 @@ def _node_errors(report: FitReport, name: str) -> np.ndarray:
     return getattr(report, name)[report.at_node]
 
 
-def fuel_crossings(model: ConvexModel) -> list[list[float] | None]:
-    """Per speed node, the engine torques (N m) where the fuel model changes piece (None: one quadratic)."""
+def fuel_crossings(model: ConvexModel) -> list[list[float] | None] | None:
+    """Per speed node, the engine torques (N m) where the fuel model changes piece (None: one quadratic); None for a
+    model of more than two pieces (the envelope: ``envelope_chords_nm`` says where it leaves the map)."""
+    if model.fuel_pieces.shape[0] > 2:
+        return None
     return piece_crossings_nm(model.fuel_pieces, np.zeros_like(model.engine_torque_max_nm), model.engine_torque_max_nm)
 
 
@@ -178,6 +181,7 @@ def format_table(model: ConvexModel, report: FitReport, paper: FitReport | None 
                    f"{fp[0, i, 2]:.4f}", _fmt_pct(f_err[i])] for j, i in enumerate(idx)]
     else:
         cross = fuel_crossings(model)
+        assert cross is not None  # two pieces here (the commands' fits)
         f_head = ["speed rpm", "T_max Nm", "q1 c0 W", "q1 c1 W/Nm", "q1 c2 W/Nm2", "q2 c0 W", "q2 c1 W/Nm",
                   "q2 c2 W/Nm2", "cross at Nm", "model err %"]
         f_rows = [[rpm[j], f"{model.engine_torque_max_nm[i]:.1f}"]
@@ -387,7 +391,7 @@ def run(args: argparse.Namespace) -> int:
                                      "torque nodes; "
                                      "a0..b2: the paper's single quadratics (reference)"},
             "model": model.to_dict(),
-            "fuel_crossing_torque_nm": fuel_crossings(model) if model.fuel_pieces.shape[0] <= 2 else None,
+            "fuel_crossing_torque_nm": fuel_crossings(model),
             "fuel_envelope_chords_nm": ([[list(c) for c in envelope_chords_nm(model, i)]
                                          for i in range(model.speeds_radps.size)]
                                         if model.fuel_fit == "envelope" else None),
